@@ -1,0 +1,28 @@
+# Set-up and the two commands the README opens with. Works on a fresh Debian/Ubuntu machine as root
+# (or with sudo): installs libusb-1.0-0 (Open3D imports it), makes .venv, installs the package with its extras.
+PY ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+
+.PHONY: setup demo test lint bench
+
+$(BIN)/mdgd: pyproject.toml
+	@ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0 || \
+	  ($(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq libusb-1.0-0 >/dev/null)
+	@[ -x $(BIN)/python ] || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q torch==2.13.0
+	$(BIN)/python -m pip install -q -e '.[dev,baselines]'
+	@touch $@
+
+setup: $(BIN)/mdgd
+
+demo: setup
+	$(BIN)/mdgd demo --out result/demo
+
+test: setup
+	$(BIN)/python -m pytest -p no:dash -q
+
+lint: setup
+	$(BIN)/ruff check mdgd_pyg tests benchmarks

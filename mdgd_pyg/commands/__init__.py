@@ -1,0 +1,1 @@
+"""Sub-commands of the ``mdgd`` CLI (see :mod:`mdgd_pyg.cli`)."""
