@@ -1,0 +1,328 @@
+r"""Evaluation metrics for multiview registration: 3DMatch registration recall, relative and absolute pose
+errors.
+
+All functions take scan->world poses ``P_i`` ``(N, 4, 4)`` (NumPy or torch; computed in float64 NumPy) and
+follow the library convention ``T_ij = P_i^{-1} P_j`` (maps scan *j* into scan *i*, the ``gt.log`` reading).
+
+* :func:`registration_recall` -- the standard 3DMatch / 3DLoMatch protocol (Choi et al. 2015; Zeng et al.
+  2017), as in the MDGD/SGHR evaluators: the pairs of the scene's ``gt.log`` with ``|i - j| > 1``; success
+  when the information-matrix RMSE proxy ``e^T Sigma e / Sigma[0, 0] <= tau^2``. :func:`scene_mean_recall`
+  averages per-scene recalls (the published number; not a pooled ratio).
+* :func:`relative_errors` + :func:`ecdf_summary` -- ScanNet-style rotation / translation errors of relative
+  poses.
+* :func:`absolute_errors` -- per-node errors after removing the global SE(3) gauge (:func:`align_gauge`).
+
+Unreached nodes (non-finite poses, e.g. a fragment in no pair) make every pair they touch a failure and are
+left out of gauge alignments.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from mdgd_pyg.errors import FormatError
+from mdgd_pyg.geometry import geodesic_angle, matrix_to_quaternion, project_to_so3, relative_pose, se3_inverse
+from mdgd_pyg.io.logs import PairLog
+
+__all__ = [
+    "RecallResult",
+    "registration_recall",
+    "scene_mean_recall",
+    "relative_errors",
+    "ecdf_summary",
+    "align_gauge",
+    "absolute_errors",
+]
+
+
+def _np_poses(poses, name: str) -> np.ndarray:
+    """``(N, 4, 4)`` float64 NumPy copy of a pose stack given as NumPy or torch."""
+    if isinstance(poses, torch.Tensor):
+        poses = poses.detach().cpu().numpy()
+    arr = np.asarray(poses, dtype=np.float64)
+    if arr.ndim != 3 or arr.shape[1:] != (4, 4):
+        raise ValueError(f"{name}: expected poses of shape (N, 4, 4), got {arr.shape}")
+    return arr
+
+
+def _rot_trans_errors(T_pred: np.ndarray, T_gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Angle between the rotations (degrees) and distance between the translations: ``(P,), (P,)``."""
+    re = np.degrees(geodesic_angle(T_gt[:, :3, :3], T_pred[:, :3, :3]))
+    te = np.linalg.norm(T_pred[:, :3, 3] - T_gt[:, :3, 3], axis=-1)
+    return re, te
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Registration recall
+# ---------------------------------------------------------------------------------------------------------
+@dataclass
+class RecallResult:
+    """Registration recall of one scene on one pair list.
+
+    Attributes:
+        recall: ``n_success / n_pairs`` (NaN when no pair is evaluated).
+        n_pairs: number of evaluated pairs (the denominator: non-consecutive ``gt.log`` pairs).
+        n_success: number of successful pairs.
+        pairs: ``(P, 2)`` the evaluated ``(i, j)``, in log order.
+        success: ``(P,)`` bool, ``rmse2 <= threshold^2``.
+        rmse2: ``(P,)`` the squared-RMSE proxy ``e^T Sigma e / Sigma[0, 0]``; inf for unreached nodes, NaN
+            (a failure, as in the reference evaluators) for an all-zero information matrix.
+        re_deg, te: ``(P,)`` rotation (degrees) / translation (m) error of ``T_pred_ij`` against ``T_gt_ij``.
+        re_mean, te_mean: means over all evaluated pairs with finite poses (the MDGD "RE/TE").
+        rre_mean, rte_mean: means over successful pairs only (the MDGD "RRE/RTE"; NaN when none succeeds).
+    """
+
+    recall: float
+    n_pairs: int
+    n_success: int
+    pairs: np.ndarray
+    success: np.ndarray
+    rmse2: np.ndarray
+    re_deg: np.ndarray
+    te: np.ndarray
+    re_mean: float
+    te_mean: float
+    rre_mean: float
+    rte_mean: float
+
+
+def _nanmean(x: np.ndarray) -> float:
+    x = x[np.isfinite(x)]
+    return float(x.mean()) if x.size else math.nan
+
+
+def registration_recall(
+    pred_poses,
+    gt_log: PairLog,
+    gt_info: PairLog,
+    threshold: float = 0.2,
+    min_gap: int = 2,
+    skip_first: bool = False,
+) -> RecallResult:
+    r"""Registration recall of predicted absolute poses on a 3DMatch-format pair list.
+
+    For each record ``(i, j)`` of ``gt_log`` with ``|i - j| >= min_gap`` (default 2: the standard
+    non-consecutive rule), the prediction ``T_ij = P_i^{-1} P_j`` is compared with ``T_gt = gt_log[(i, j)]``:
+    ``dT = T_gt^{-1} T_ij``, ``e = [dt_x, dt_y, dt_z, q_x, q_y, q_z]`` with ``dt`` the translation of ``dT``
+    and ``q`` the unit quaternion of its rotation with ``q_w >= 0``, and
+
+    .. math:: p = e^\top \Sigma e / \Sigma_{00}
+
+    with ``Sigma = gt_info[(i, j)]`` (6x6, translation block first, as in ``gt.info``). ``p`` approximates the
+    squared RMSE of the GT correspondences under ``dT``; the pair succeeds if ``p <= threshold^2``.
+
+    Args:
+        pred_poses: ``(N, 4, 4)`` scan->world poses; non-finite poses fail every pair they are in.
+        gt_log: the scene's ``gt.log`` (:func:`mdgd_pyg.io.read_gt_log`).
+        gt_info: the matching ``gt.info``; every evaluated pair must be in it.
+        threshold: RMSE threshold ``tau`` in metres (0.2 for 3DMatch/3DLoMatch, 0.5 for ETH).
+        min_gap: smallest ``|i - j|`` evaluated; 2 is the standard protocol, 1 evaluates every pair.
+        skip_first: reproduce the reference evaluators' quirk (the GT mask uses index 0 as "absent", so the
+            first log record is dropped from numerator and denominator). Off by default (strict protocol).
+            It matters only for 3DLoMatch, whose first record is non-consecutive in 7 of the 8 scenes.
+
+    Returns:
+        :class:`RecallResult`.
+
+    Raises:
+        FormatError: a pair refers to a node outside ``pred_poses``, or ``gt_info`` lacks an evaluated pair.
+    """
+    P = _np_poses(pred_poses, "pred_poses")
+    records = list(gt_log.matrices.items())
+    if skip_first:
+        records = records[1:]
+    records = [(k, T) for k, T in records if abs(k[0] - k[1]) >= min_gap]
+    n = len(records)
+    pairs = np.array([k for k, _ in records], dtype=np.int64).reshape(n, 2)
+    if n and pairs.max() >= len(P):
+        bad = tuple(pairs[pairs.max(1) >= len(P)][0])
+        raise FormatError(
+            f"pair {bad} of the gt.log refers to a node >= {len(P)} = number of predicted poses"
+        )
+    missing = [k for k, _ in records if k not in gt_info.matrices]
+    if missing:
+        raise FormatError(
+            f"gt.info has no information matrix for pair {missing[0]} ({len(missing)} missing): "
+            "pass the gt.info that belongs to this gt.log"
+        )
+    T_gt = np.stack([T for _, T in records]) if n else np.zeros((0, 4, 4))
+    info = np.stack([gt_info.matrices[k] for k, _ in records]) if n else np.zeros((0, 6, 6))
+
+    T_pred = relative_pose(P[pairs[:, 0]], P[pairs[:, 1]])
+    finite = np.isfinite(T_pred).all(axis=(1, 2))
+    T_pred = np.where(finite[:, None, None], T_pred, np.eye(4))  # placeholder, masked out below
+    dT = se3_inverse(T_gt) @ T_pred
+    q = matrix_to_quaternion(dT[:, :3, :3])  # (x, y, z, w), w >= 0
+    e = np.concatenate((dT[:, :3, 3], q[:, :3]), axis=1)  # (P, 6): [t, q_xyz], the gt.info order
+    with np.errstate(invalid="ignore", divide="ignore"):
+        # An all-zero gt.info block (3DLoMatch home_md (23, 25)) gives NaN: a failure, as in the reference.
+        rmse2 = np.einsum("pi,pij,pj->p", e, info, e) / info[:, 0, 0]
+    rmse2 = np.where(finite, rmse2, np.inf)
+    success = rmse2 <= threshold**2
+
+    re, te = _rot_trans_errors(T_pred, T_gt)
+    re, te = np.where(finite, re, np.nan), np.where(finite, te, np.nan)
+    n_success = int(success.sum())
+    return RecallResult(
+        recall=n_success / n if n else math.nan,
+        n_pairs=n,
+        n_success=n_success,
+        pairs=pairs,
+        success=success,
+        rmse2=rmse2,
+        re_deg=re,
+        te=te,
+        re_mean=_nanmean(re),
+        te_mean=_nanmean(te),
+        rre_mean=_nanmean(re[success]),
+        rte_mean=_nanmean(te[success]),
+    )
+
+
+def scene_mean_recall(results: Mapping[str, RecallResult]) -> float:
+    """Mean over scenes of the per-scene recall (the published 3DMatch RR); pair-less scenes are skipped."""
+    vals = [r.recall for r in results.values() if r.n_pairs > 0]
+    if not vals:
+        raise ValueError("scene_mean_recall: no scene with an evaluated pair")
+    return float(np.mean(vals))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Relative pose errors and their eCDF
+# ---------------------------------------------------------------------------------------------------------
+def relative_errors(pred_poses, gt_poses, pairs: Sequence[tuple[int, int]] | np.ndarray | None = None):
+    """Errors of the relative poses ``T_ij = P_i^{-1} P_j`` of a prediction against the GT.
+
+    Args:
+        pred_poses, gt_poses: ``(N, 4, 4)`` scan->world poses.
+        pairs: ``(P, 2)`` node pairs; every ``i < j`` when ``None``.
+
+    Returns:
+        ``re_deg (P,)``: angle of ``R_gt_ij^T R_pred_ij`` in degrees; ``te (P,)``: ``|t_pred_ij - t_gt_ij|``
+        in the units of the poses. Pairs touching a non-finite pose give NaN.
+    """
+    Pp, Pg = _np_poses(pred_poses, "pred_poses"), _np_poses(gt_poses, "gt_poses")
+    if Pp.shape != Pg.shape:
+        raise ValueError(f"pred_poses {Pp.shape} and gt_poses {Pg.shape} differ in shape")
+    if pairs is None:
+        ii, jj = np.triu_indices(len(Pp), k=1)
+    else:
+        pr = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+        ii, jj = pr[:, 0], pr[:, 1]
+    T_pred = relative_pose(Pp[ii], Pp[jj])
+    T_gt = relative_pose(Pg[ii], Pg[jj])
+    with np.errstate(invalid="ignore"):
+        re, te = _rot_trans_errors(T_pred, T_gt)
+    bad = ~(np.isfinite(T_pred).all(axis=(1, 2)) & np.isfinite(T_gt).all(axis=(1, 2)))
+    re[bad], te[bad] = np.nan, np.nan
+    return re, te
+
+
+def ecdf_summary(
+    re_deg,
+    te,
+    rot_thresholds: Sequence[float] = (3, 5, 10, 30, 45),
+    trans_thresholds: Sequence[float] = (0.05, 0.1, 0.25, 0.5, 0.75),
+    strict: bool = False,
+) -> dict[str, float]:
+    """Mean, median and empirical CDF of rotation / translation errors (ScanNet protocol, one scene).
+
+    ``frac <= threshold`` by default (the MDGD evaluator); ``strict=True`` uses ``<`` (the SGHR evaluator).
+    NaN errors (unreached nodes) count as failures in the fractions and are left out of the mean and median.
+
+    Returns:
+        ``{"re_mean", "re_median", "te_mean", "te_median", "re@<thr>" ..., "te@<thr>" ...}``, e.g.
+        ``"re@3"`` is the fraction of pairs with ``re_deg <= 3`` and ``"te@0.05"`` that with ``te <= 0.05``.
+    """
+    re = np.asarray(re_deg, dtype=np.float64).ravel()
+    te = np.asarray(te, dtype=np.float64).ravel()
+    if re.shape != te.shape:
+        raise ValueError(f"re_deg {re.shape} and te {te.shape} must have the same length")
+    cmp = np.less if strict else np.less_equal
+    out: dict[str, float] = {}
+    for name, x, thr in (("re", re, rot_thresholds), ("te", te, trans_thresholds)):
+        ok = x[np.isfinite(x)]
+        out[f"{name}_mean"] = float(ok.mean()) if ok.size else math.nan
+        out[f"{name}_median"] = float(np.median(ok)) if ok.size else math.nan
+        with np.errstate(invalid="ignore"):
+            for t in thr:
+                out[f"{name}@{t:g}"] = float(cmp(x, t).mean()) if x.size else math.nan
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Absolute errors after gauge alignment
+# ---------------------------------------------------------------------------------------------------------
+def _gauge_lsq(Pp: np.ndarray, Pg: np.ndarray, trans_weight: float) -> np.ndarray:
+    """World transform ``G`` minimising ``sum |R_G R_i - R_gt_i|_F^2 + w sum |R_G t_i + t_G - t_gt_i|^2``.
+
+    Both terms are linear in ``R_G`` after centring the translations, so the minimiser is the SO(3)
+    projection of ``sum R_gt_i R_i^T + w sum (t_gt_i - mean)(t_i - mean)^T``; ``t_G`` then matches the
+    centroids.
+    """
+    Rp, Rg = Pp[:, :3, :3], Pg[:, :3, :3]
+    tp, tg = Pp[:, :3, 3], Pg[:, :3, 3]
+    cp, cg = tp.mean(0), tg.mean(0)
+    M = np.einsum("nij,nkj->ik", Rg, Rp) + trans_weight * (tg - cg).T @ (tp - cp)
+    G = np.eye(4)
+    G[:3, :3] = project_to_so3(M)
+    G[:3, 3] = cg - G[:3, :3] @ cp
+    return G
+
+
+def align_gauge(
+    pred_poses, gt_poses, align: str = "lsq", anchor: int = 0, trans_weight: float = 1.0
+) -> np.ndarray:
+    """The world transform ``G (4, 4)`` that best maps a prediction onto the GT (``G P_i ~ P_gt_i``).
+
+    * ``"anchor"``: ``G = P_gt_a P_a^{-1}``, so node ``anchor`` is exact (the pose-graph solvers' gauge);
+    * ``"lsq"``: the least-squares gauge of all nodes, minimising the chordal rotation distance
+      ``sum |R_G R_i - R_gt_i|_F^2`` plus ``trans_weight`` times the camera-centre distance
+      ``sum |R_G t_i + t_G - t_gt_i|^2`` (closed form, one SVD; ``trans_weight`` in 1/units^2);
+    * ``"none"``: ``G = I`` (the poses share the GT world frame already).
+
+    Nodes with a non-finite predicted or GT pose are left out.
+    """
+    Pp, Pg = _np_poses(pred_poses, "pred_poses"), _np_poses(gt_poses, "gt_poses")
+    if Pp.shape != Pg.shape:
+        raise ValueError(f"pred_poses {Pp.shape} and gt_poses {Pg.shape} differ in shape")
+    ok = np.isfinite(Pp).all(axis=(1, 2)) & np.isfinite(Pg).all(axis=(1, 2))
+    if not ok.any():
+        raise ValueError("align_gauge: no node has a finite predicted and GT pose")
+    if align == "anchor":
+        if not 0 <= anchor < len(Pp) or not ok[anchor]:
+            raise ValueError(f"align_gauge: anchor node {anchor} has no finite pose (of {len(Pp)} nodes)")
+        return Pg[anchor] @ se3_inverse(Pp[anchor])
+    if align == "lsq":
+        return _gauge_lsq(Pp[ok], Pg[ok], trans_weight)
+    if align == "none":
+        return np.eye(4)
+    raise ValueError(f"align_gauge: align must be 'anchor', 'lsq' or 'none', got {align!r}")
+
+
+def absolute_errors(pred_poses, gt_poses, align: str = "anchor", anchor: int = 0, trans_weight: float = 1.0):
+    """Per-node rotation / translation errors of scan->world poses after removing the global SE(3) gauge.
+
+    A prediction is only defined up to a world transform ``G`` (``P_i -> G P_i``); the errors are those of
+    ``G P_i`` against ``P_gt_i``, with ``G`` from :func:`align_gauge` (``align`` = ``"anchor"``, ``"lsq"`` or
+    ``"none"``). Nodes with a non-finite predicted or GT pose get NaN errors.
+
+    Args:
+        pred_poses, gt_poses: ``(N, 4, 4)``.
+
+    Returns:
+        ``rot_err_deg (N,)``, the angle of ``R_gt_i^T R_G R_i``, and ``trans_err (N,)``,
+        ``|R_G t_i + t_G - t_gt_i|``.
+    """
+    G = align_gauge(pred_poses, gt_poses, align, anchor, trans_weight)
+    Pp, Pg = _np_poses(pred_poses, "pred_poses"), _np_poses(gt_poses, "gt_poses")
+    ok = np.isfinite(Pp).all(axis=(1, 2)) & np.isfinite(Pg).all(axis=(1, 2))
+    rot = np.full(len(Pp), np.nan)
+    trans = np.full(len(Pp), np.nan)
+    rot[ok], trans[ok] = _rot_trans_errors(G @ Pp[ok], Pg[ok])
+    return rot, trans
