@@ -130,20 +130,54 @@ def matrix_to_quaternion(R: Tensor) -> Tensor:
     # Four candidate (unnormalised) quaternions, each well conditioned when its pivot is large.
     cand = torch.stack(
         (
-            torch.stack((m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1],
-                         1 + tr), -1),
-            torch.stack((1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2], m[..., 0, 1] + m[..., 1, 0],
-                         m[..., 0, 2] + m[..., 2, 0], m[..., 2, 1] - m[..., 1, 2]), -1),
-            torch.stack((m[..., 0, 1] + m[..., 1, 0], 1 - m[..., 0, 0] + m[..., 1, 1] - m[..., 2, 2],
-                         m[..., 1, 2] + m[..., 2, 1], m[..., 0, 2] - m[..., 2, 0]), -1),
-            torch.stack((m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1],
-                         1 - m[..., 0, 0] - m[..., 1, 1] + m[..., 2, 2], m[..., 1, 0] - m[..., 0, 1]), -1),
+            torch.stack(
+                (
+                    m[..., 2, 1] - m[..., 1, 2],
+                    m[..., 0, 2] - m[..., 2, 0],
+                    m[..., 1, 0] - m[..., 0, 1],
+                    1 + tr,
+                ),
+                -1,
+            ),
+            torch.stack(
+                (
+                    1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2],
+                    m[..., 0, 1] + m[..., 1, 0],
+                    m[..., 0, 2] + m[..., 2, 0],
+                    m[..., 2, 1] - m[..., 1, 2],
+                ),
+                -1,
+            ),
+            torch.stack(
+                (
+                    m[..., 0, 1] + m[..., 1, 0],
+                    1 - m[..., 0, 0] + m[..., 1, 1] - m[..., 2, 2],
+                    m[..., 1, 2] + m[..., 2, 1],
+                    m[..., 0, 2] - m[..., 2, 0],
+                ),
+                -1,
+            ),
+            torch.stack(
+                (
+                    m[..., 0, 2] + m[..., 2, 0],
+                    m[..., 1, 2] + m[..., 2, 1],
+                    1 - m[..., 0, 0] - m[..., 1, 1] + m[..., 2, 2],
+                    m[..., 1, 0] - m[..., 0, 1],
+                ),
+                -1,
+            ),
         ),
         dim=-2,
     )  # (..., 4, 4)
-    pivots = torch.stack((1 + tr, 1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2],
-                          1 - m[..., 0, 0] + m[..., 1, 1] - m[..., 2, 2],
-                          1 - m[..., 0, 0] - m[..., 1, 1] + m[..., 2, 2]), -1)
+    pivots = torch.stack(
+        (
+            1 + tr,
+            1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2],
+            1 - m[..., 0, 0] + m[..., 1, 1] - m[..., 2, 2],
+            1 - m[..., 0, 0] - m[..., 1, 1] + m[..., 2, 2],
+        ),
+        -1,
+    )
     best = pivots.argmax(-1)
     q = torch.gather(cand, -2, best[..., None, None].expand(best.shape + (1, 4))).squeeze(-2)
     q = q / q.norm(dim=-1, keepdim=True).clamp_min(_eps(q))
@@ -165,9 +199,9 @@ def skew(v: Tensor) -> Tensor:
 def so3_exp(omega: Tensor) -> Tensor:
     """Rodrigues' formula: axis-angle ``(..., 3)`` to rotation ``(..., 3, 3)``; exact near ``theta = 0``."""
     theta2 = (omega * omega).sum(-1, keepdim=True)[..., None]  # (..., 1, 1)
-    theta = theta2.clamp_min(0).sqrt()
     small = theta2 < 1e-8
-    safe = torch.where(small, torch.ones_like(theta), theta)
+    # sqrt only of safe values: d sqrt(x)/dx is infinite at 0 and would make the gradient at omega = 0 NaN.
+    safe = torch.where(small, torch.ones_like(theta2), theta2).sqrt()
     a = torch.where(small, 1 - theta2 / 6, torch.sin(safe) / safe)
     b = torch.where(small, 0.5 - theta2 / 24, (1 - torch.cos(safe)) / (safe * safe))
     K = skew(omega)
@@ -183,7 +217,9 @@ def so3_log(R: Tensor) -> Tensor:
     from the antisymmetric part, so that ``so3_exp(so3_log(R)) == R`` for every rotation.
     """
     cos = ((R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1) / 2).clamp(-1, 1)
-    v = 0.5 * torch.stack((R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]), -1)
+    v = 0.5 * torch.stack(
+        (R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]), -1
+    )
     sin = v.norm(dim=-1)
     theta = torch.atan2(sin, cos)
     # Regular branch: omega = theta / sin(theta) * v  (series near 0).
@@ -209,7 +245,9 @@ def geodesic_angle(R1: Tensor, R2: Tensor) -> Tensor:
     """Angle of ``R1^T R2`` in radians, ``(..., 3, 3) x (..., 3, 3) -> (...)``; accurate at 0 and pi (atan2)."""
     D = R1.transpose(-1, -2) @ R2
     cos = (D[..., 0, 0] + D[..., 1, 1] + D[..., 2, 2] - 1) / 2
-    v = 0.5 * torch.stack((D[..., 2, 1] - D[..., 1, 2], D[..., 0, 2] - D[..., 2, 0], D[..., 1, 0] - D[..., 0, 1]), -1)
+    v = 0.5 * torch.stack(
+        (D[..., 2, 1] - D[..., 1, 2], D[..., 0, 2] - D[..., 2, 0], D[..., 1, 0] - D[..., 0, 1]), -1
+    )
     return torch.atan2(v.norm(dim=-1), cos)
 
 

@@ -114,8 +114,9 @@ class PoseGraph(Data):
         s, t = self.edge_index
         n = self.num_nodes
         have = set((s * n + t).tolist())
-        keep = torch.tensor([int(b) * n + int(a) not in have for a, b in zip(s.tolist(), t.tolist())],
-                            dtype=torch.bool)
+        keep = torch.tensor(
+            [int(b) * n + int(a) not in have for a, b in zip(s.tolist(), t.tolist(), strict=True)], dtype=torch.bool
+        )
         out = self.clone()
         out.edge_index = torch.cat((self.edge_index, self.edge_index[:, keep].flip(0)), 1)
         out.rel_pose = torch.cat((self.rel_pose, se3_inverse(self.rel_pose[keep])), 0)
@@ -153,7 +154,9 @@ class PoseGraph(Data):
         as ``u -> v`` (its ``rel_pose`` must map u into v)."""
         n = G.number_of_nodes()
         if sorted(G.nodes) != list(range(n)):
-            raise ValueError("from_networkx needs nodes labelled 0..N-1; relabel with nx.convert_node_labels_to_integers")
+            raise ValueError(
+                "from_networkx needs nodes labelled 0..N-1; relabel with nx.convert_node_labels_to_integers"
+            )
         edges = list(G.edges(data=True))
         ei = np.array([[u for u, _, _ in edges], [v for _, v, _ in edges]], dtype=np.int64).reshape(2, -1)
         rel = np.stack([d["rel_pose"] for _, _, d in edges]) if edges else np.zeros((0, 4, 4))
@@ -165,6 +168,12 @@ class PoseGraph(Data):
             return None
 
         return cls.from_measurements(
-            n, ei, rel, edge_conf=ec, init_pose=node_stack("init_pose"), gt_pose=node_stack("gt_pose"),
-            node_conf=node_stack("node_conf"), dtype=dtype,
+            n,
+            ei,
+            rel,
+            edge_conf=ec,
+            init_pose=node_stack("init_pose"),
+            gt_pose=node_stack("gt_pose"),
+            node_conf=node_stack("node_conf"),
+            dtype=dtype,
         )

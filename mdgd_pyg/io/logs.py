@@ -1,9 +1,9 @@
 """3DMatch / Redwood trajectory files: ``gt.log``, ``gt.info``, ``gt_overlap.log``.
 
-``gt.log``: blocks of 5 lines, header ``i j n`` then the 4x4 ``T_ij`` with ``p_i = T_ij p_j`` (maps fragment j into
-fragment i), i.e. ``T_ij = P_i^{-1} P_j`` in the library's convention. Rotations are projected onto SO(3) on
-reading (the files print too few digits to be orthonormal). ``gt.info``: blocks of 7 lines, header then a 6x6
-information matrix. ``gt_overlap.log``: ``i,j,overlap`` per line. All split on any whitespace (or commas).
+``gt.log``: blocks of 5 lines, header ``i j n`` then the 4x4 ``T_ij`` with ``p_i = T_ij p_j`` (maps fragment j
+into fragment i), i.e. ``T_ij = P_i^{-1} P_j`` in the library's convention. Rotations are projected onto SO(3)
+on reading (the files print too few digits to be orthonormal). ``gt.info``: blocks of 7 lines, header then a
+6x6 information matrix. ``gt_overlap.log``: ``i,j,overlap`` per line. All split on any whitespace (or commas).
 """
 
 from __future__ import annotations
@@ -21,7 +21,8 @@ __all__ = ["PairLog", "read_gt_log", "write_gt_log", "read_gt_info", "write_gt_i
 
 @dataclass
 class PairLog:
-    """Records of a ``gt.log``/``gt.info`` file: ``matrices[(i, j)]`` is ``T_ij`` (4x4) or a 6x6 information."""
+    """Records of a ``gt.log``/``gt.info`` file: ``matrices[(i, j)]`` is ``T_ij`` (4x4) or a 6x6
+    information matrix."""
 
     matrices: dict[tuple[int, int], np.ndarray] = field(default_factory=dict)
     num_fragments: int = 0
@@ -41,7 +42,9 @@ def _read_blocks(path: str | Path, rows: int, kind: str) -> PairLog:
         raise FormatError(f"{path}: cannot read {kind} file ({err.strerror})") from err
     lines = [ln for ln in lines if ln]
     if len(lines) % (rows + 1):
-        raise FormatError(f"{path}: {len(lines)} non-empty lines is not a multiple of {rows + 1} ({kind} blocks)")
+        raise FormatError(
+            f"{path}: {len(lines)} non-empty lines is not a multiple of {rows + 1} ({kind} blocks)"
+        )
     out = PairLog()
     for b in range(0, len(lines), rows + 1):
         head = lines[b]
@@ -51,7 +54,9 @@ def _read_blocks(path: str | Path, rows: int, kind: str) -> PairLog:
         except (ValueError, IndexError) as err:
             raise FormatError(f"{path}: block at line {b + 1} is not a {kind} record: {err}") from err
         if mat.shape != (rows, rows):
-            raise FormatError(f"{path}: block at line {b + 1} has a {mat.shape} matrix, expected {rows}x{rows}")
+            raise FormatError(
+                f"{path}: block at line {b + 1} has a {mat.shape} matrix, expected {rows}x{rows}"
+            )
         out.matrices[(i, j)] = mat
         out.num_fragments = max(out.num_fragments, n)
     return out
