@@ -1,0 +1,158 @@
+r"""Per-scan features: a voxel size from the data, FPFH descriptors on random keypoints, user descriptors (.npz).
+
+The default voxel size (:func:`default_voxel_size`) needs no flags for rooms in metres and for objects of a few
+centimetres. It is the geometric mean of two scale cues,
+
+.. math:: v = \sqrt{\tfrac{\mathrm{diag}}{100} \cdot 5\,\tilde d_{nn}},
+
+``diag`` = diagonal of the 1-99 % percentile box (robust to stray points), ``d_nn`` = median nearest-neighbour
+spacing (over a seeded sample of up to 20 000 points, neighbours searched in the whole scan), never below
+``2 d_nn`` (a grid finer than the sampling removes nothing). On the 3DMatch kitchen fragments (4.5 m, 6 mm
+spacing) it gives 3.2-3.4 cm; on the Stanford bunny scans (0.25 m, 0.5 mm) 2.3-2.5 mm, inside the ranges where
+FPFH matching works (FINDINGS §1). For a scan set, use one voxel size for all scans (e.g. the median).
+
+:func:`compute_features`: voxel down-sampling, normals (hybrid radius ``2v``, 30 neighbours; oriented toward
+``viewpoint`` when given, which raises the inlier ratio on the kitchen), FPFH (radius ``5v``, 100 neighbours),
+L2-normalised, on a seeded random subset of at most ``max_keypoints`` down-sampled points. Points with an all-zero
+FPFH (isolated points) are never keypoints: they would all match each other at distance 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mdgd_pyg.errors import FormatError, ScanReadError
+
+__all__ = ["ScanFeatures", "default_voxel_size", "compute_features", "load_features_npz"]
+
+
+@dataclass
+class ScanFeatures:
+    """Keypoints and descriptors of one scan.
+
+    Attributes:
+        keypoints: ``(K, 3)`` float32 keypoint positions in the scan's frame.
+        descriptors: ``(K, D)`` float32, row ``i`` describes ``keypoints[i]`` (FPFH: ``D = 33``, unit L2 norm).
+        voxel_size: the voxel size the features were computed at (also sets the pairwise thresholds).
+        points: ``(P, 3)`` float32 down-sampled cloud (for ICP / plane steps), or ``None`` for user features.
+        normals: ``(P, 3)`` float32 unit normals of ``points``, or ``None``.
+    """
+
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+    voxel_size: float
+    points: np.ndarray | None = None
+    normals: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.keypoints)
+
+
+def _as_points(points, what: str = "points") -> np.ndarray:
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ScanReadError(f"{what}: expected an (N, 3) array, got shape {pts.shape}")
+    pts = pts[np.isfinite(pts).all(1)]
+    if len(pts) < 10:
+        raise ScanReadError(f"{what}: only {len(pts)} finite points; a scan needs at least 10")
+    return pts
+
+
+def default_voxel_size(points: np.ndarray, seed: int = 0) -> float:
+    """Voxel size for a scan ``(N, 3)``: ``max(sqrt(diag/100 * 5 d_nn), 2 d_nn)`` (see the module docstring)."""
+    from scipy.spatial import cKDTree
+
+    pts = _as_points(points)
+    lo, hi = np.percentile(pts, [1, 99], axis=0)
+    diag = float(np.linalg.norm(hi - lo))
+    rng = np.random.default_rng(seed)
+    sample = pts[rng.choice(len(pts), min(len(pts), 20000), replace=False)]
+    d, _ = cKDTree(pts).query(sample, k=2)  # the sample's neighbours in the whole scan: exact spacing
+    d_nn = float(np.median(d[:, 1]))
+    if diag <= 0 or d_nn <= 0:
+        raise ScanReadError("points: all points coincide; no voxel size can be derived, pass voxel_size")
+    return float(max(np.sqrt(diag / 100.0 * 5.0 * d_nn), 2.0 * d_nn))
+
+
+def compute_features(
+    points: np.ndarray,
+    voxel_size: float | None = None,
+    max_keypoints: int = 5000,
+    seed: int = 0,
+    viewpoint: np.ndarray | None = None,
+) -> ScanFeatures:
+    """FPFH features of one scan.
+
+    Args:
+        points: ``(N, 3)`` scan points (any float dtype; non-finite rows are dropped).
+        voxel_size: down-sampling voxel; :func:`default_voxel_size` when ``None``.
+        max_keypoints: keep at most this many down-sampled points as keypoints (seeded random subset).
+        seed: keypoint sampling seed.
+        viewpoint: ``(3,)`` sensor position in the scan's frame; normals are flipped to face it when given
+            (e.g. ``(0, 0, 0)`` for 3DMatch fragments, which sit in front of the camera origin).
+
+    Returns:
+        :class:`ScanFeatures` with ``K = min(max_keypoints, #non-zero FPFH)`` keypoints, ``(K, 33)`` descriptors.
+    """
+    import open3d as o3d
+
+    pts = _as_points(points)
+    v = float(voxel_size) if voxel_size is not None else default_voxel_size(pts, seed)
+    if not v > 0:
+        raise ValueError(f"voxel_size must be > 0, got {voxel_size}")
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(v)
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * v, max_nn=30))
+    if viewpoint is not None:
+        pcd.orient_normals_towards_camera_location(np.asarray(viewpoint, dtype=np.float64).reshape(3))
+    fpfh = o3d.pipelines.registration.compute_fpfh_feature(
+        pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * v, max_nn=100)
+    )
+    desc = np.asarray(fpfh.data, dtype=np.float32).T  # (P, 33)
+    down = np.asarray(pcd.points, dtype=np.float32)
+    norm = np.linalg.norm(desc, axis=1)
+    valid = np.flatnonzero(norm > 0)
+    if len(valid) == 0:
+        raise ScanReadError(f"scan with {len(pts)} points has no point with neighbours at voxel {v:g}; "
+                            "pass a larger voxel_size")
+    rng = np.random.default_rng(seed)
+    keep = np.sort(rng.choice(valid, min(max_keypoints, len(valid)), replace=False))
+    return ScanFeatures(
+        keypoints=down[keep],
+        descriptors=desc[keep] / norm[keep, None],
+        voxel_size=v,
+        points=down,
+        normals=np.asarray(pcd.normals, dtype=np.float32),
+    )
+
+
+def load_features_npz(path: str | Path, voxel_size: float | None = None) -> ScanFeatures:
+    """User keypoints and descriptors from ``.npz`` with keys ``keypoints`` ``(K, 3)`` and ``descriptors`` ``(K, D)``.
+
+    An optional key ``voxel_size`` (scalar) is used when the argument is ``None``; otherwise
+    :func:`default_voxel_size` of the keypoints. Descriptors are used as given (not re-normalised).
+    """
+    path = Path(path)
+    try:
+        data = np.load(path)
+    except (OSError, ValueError) as err:
+        raise FormatError(f"{path}: cannot read as .npz ({err})") from err
+    with data:
+        for key in ("keypoints", "descriptors"):
+            if key not in data.files:
+                raise FormatError(f"{path}: missing key '{key}' (has {sorted(data.files)}); save with "
+                                  "np.savez(path, keypoints=(K,3) array, descriptors=(K,D) array)")
+        kp = np.asarray(data["keypoints"], dtype=np.float32)
+        desc = np.asarray(data["descriptors"], dtype=np.float32)
+        if voxel_size is None and "voxel_size" in data.files:
+            voxel_size = float(data["voxel_size"])
+    if kp.ndim != 2 or kp.shape[1] != 3:
+        raise FormatError(f"{path}: 'keypoints' has shape {kp.shape}, expected (K, 3)")
+    if desc.ndim != 2 or desc.shape[0] != kp.shape[0]:
+        raise FormatError(f"{path}: 'descriptors' has shape {desc.shape}, expected ({kp.shape[0]}, D)")
+    if not (np.isfinite(kp).all() and np.isfinite(desc).all()):
+        raise FormatError(f"{path}: keypoints or descriptors contain NaN/inf")
+    v = float(voxel_size) if voxel_size is not None else default_voxel_size(kp)
+    return ScanFeatures(keypoints=kp, descriptors=desc, voxel_size=v)
