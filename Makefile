@@ -22,7 +22,7 @@ demo: setup
 	$(BIN)/mdgd demo --out result/demo
 
 test: setup
-	$(BIN)/python -m pytest -p no:dash -q
+	OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 $(BIN)/python -m pytest -p no:dash -q
 
 lint: setup
 	$(BIN)/ruff check mdgd_pyg tests benchmarks
