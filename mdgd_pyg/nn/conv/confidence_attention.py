@@ -14,8 +14,8 @@ __all__ = ["ConfidenceAttentionConv"]
 
 
 class ConfidenceAttentionConv(MessagePassing):
-    r"""The confidence attention of `"Learning Multi-view Registration with Deep Graph Diffusion"` (MDGD,
-    Li et al., RA-L 2024), as a graph convolution.
+    r"""The confidence attention of `"Matching Distance and Geometric Distribution Aided Learning Multiview
+    Point Cloud Registration"` (MDGD, Li et al., RA-L 2024), as a graph convolution.
 
     For an edge :math:`j \rightarrow i` with message input :math:`m_{ij} = [x_j \,\|\, e_{ij}]` (or
     :math:`m_{ij} = e_{ij}` with ``message="edge"``), head :math:`h` of size :math:`d = F_{out}/H`:
