@@ -1,0 +1,129 @@
+"""``mdgd register``: register scan files into one frame and write the results (see :mod:`mdgd_pyg.report`).
+
+Bad input policy (documented in ``--help`` too):
+
+* A file that is missing, unreadable, empty, of an unknown format or without finite points is **skipped with a
+  warning**; the others are registered and written. The same file given twice is used once (warning).
+  Points with NaN/inf coordinates are dropped from their scan (warning).
+* Scans that overlap no other registered scan are **not placed**: the rest is registered and written, each
+  connected group in its own frame, and the unplaced scans are listed (warning and ``report.json``).
+* Exit codes: ``0`` every input registered; ``3`` results written but some inputs were skipped or some scans not
+  placed; ``2`` nothing could be done (fewer than two usable scans, no pair registered, bad arguments).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+EXIT_OK, EXIT_FATAL, EXIT_PARTIAL = 0, 2, 3
+
+EPILOG = """bad input: unreadable/empty/non-finite files are skipped with a warning; scans that overlap nothing are
+reported as not placed. Exit code 0: all registered; 3: results written, but some inputs skipped or not placed;
+2: nothing could be done."""
+
+
+def add_common_options(p: argparse.ArgumentParser) -> None:
+    """Options shared by ``register`` and ``demo``."""
+    from mdgd_pyg.pipeline import GRAPH_MODES
+
+    p.add_argument("--out", type=Path, help="output folder (created)")
+    p.add_argument("--voxel-size", type=float, default=None, help="voxel size in scan units (default: from the data)")
+    p.add_argument("--k", type=int, default=10, help="partners per scan in the sparse graph (default %(default)s)")
+    p.add_argument("--graph", choices=GRAPH_MODES, default="sparse", help="which pairs to register (default sparse)")
+    p.add_argument("--sync", default="hr-irls", help="synchronisation method (default hr-irls)")
+    p.add_argument("--overlap", choices=("count", "learned"), default="count",
+                   help="overlap score used to choose pairs (default count: training-free)")
+    p.add_argument("--max-keypoints", type=int, default=5000, help="keypoints per scan (default %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default %(default)s)")
+    p.add_argument("--orient-normals", action="store_true",
+                   help="orient normals toward each scan's origin (the sensor, e.g. RGB-D fragments); "
+                        "raises the inlier ratio when the scans are in sensor coordinates")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--no-figure", action="store_true", help="do not draw overview.png")
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "register", help="register scan files (PLY, PCD, XYZ, NPY) into one frame",
+        description="Register scans into one frame: FPFH features, all-pair matching, a sparse top-k graph, "
+                    "pairwise RANSAC on the chosen pairs, spanning-tree initialisation and synchronisation.",
+        epilog=EPILOG,
+    )
+    p.add_argument("scans", nargs="+", type=Path, help="scan files, or folders of scan files")
+    add_common_options(p)
+    p.set_defaults(run=run, out=None)
+    return p
+
+
+def expand_inputs(items: list[Path]) -> list[Path]:
+    """Folders become their scan files (sorted); files are kept as given (missing ones fail later, by name)."""
+    from mdgd_pyg.io.scans import SCAN_SUFFIXES
+
+    out: list[Path] = []
+    for item in items:
+        if item.is_dir():
+            out.extend(sorted(f for f in item.iterdir() if f.is_file() and f.suffix.lower() in SCAN_SUFFIXES))
+        else:
+            out.append(item)
+    return out
+
+
+def emit_warnings(caught, command: str, seen: set[str]) -> None:
+    """Print each distinct warning once, one line each."""
+    for w in caught:
+        msg = " ".join(str(w.message).split())
+        if msg not in seen:
+            seen.add(msg)
+            print(f"mdgd {command}: warning: {msg}", file=sys.stderr)
+
+
+def run_pipeline(inputs, args, command: str, **kwargs):
+    """``register_scans`` + ``write_report`` with warnings printed as single lines; returns (result, files)."""
+    from mdgd_pyg.pipeline import register_scans
+    from mdgd_pyg.report import write_report
+
+    seen: set[str] = set()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            result = register_scans(
+                inputs, voxel_size=args.voxel_size, max_keypoints=args.max_keypoints, k=args.k, graph=args.graph,
+                sync=args.sync, overlap=args.overlap, seed=args.seed, progress=not args.quiet, **kwargs,
+            )  # fmt: skip
+            files = write_report(result, args.out, figure=not args.no_figure)
+        finally:
+            emit_warnings(caught, command, seen)
+    return result, files
+
+
+def print_summary(result, files, out: Path) -> None:
+    placed = int(result.placed.sum())
+    used = sum(1 for p in result.pairs if p.chosen and p.flag == "")
+    tried = sum(1 for p in result.pairs if p.T_ij is not None)
+    print(f"registered {placed}/{result.num_scans} scans: {tried} of {len(result.pairs)} pairs registered, "
+          f"{used} in the pose graph, {result.times['total']:.1f} s")
+    stages = ", ".join(f"{k} {v:.2f}" for k, v in result.times.items() if k != "total")
+    print(f"stage times (s): {stages}")
+    if result.unplaced():
+        print(f"not placed: {', '.join(result.unplaced())}")
+    print(f"outputs in {out}/: {', '.join(sorted(files))}")
+
+
+def run(args) -> int:
+    if args.out is None:
+        print("mdgd register: error: --out DIR is required", file=sys.stderr)
+        return EXIT_FATAL
+    inputs = expand_inputs(list(args.scans))
+    if not inputs:
+        print("mdgd register: error: no scan files found in " + ", ".join(map(str, args.scans)), file=sys.stderr)
+        return EXIT_FATAL
+    vps = [np.zeros(3)] * len(inputs) if args.orient_normals else None
+    result, files = run_pipeline(inputs, args, "register", viewpoints=vps)
+    print_summary(result, files, args.out)
+    lost = any(reason != "duplicate" for _, reason in result.skipped)  # a repeated file loses nothing
+    return EXIT_PARTIAL if lost or not result.placed.all() else EXIT_OK

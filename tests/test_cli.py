@@ -1,0 +1,75 @@
+"""``mdgd register`` and ``mdgd demo`` from the command line (in-process)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from test_bad_input import run_cli
+from test_pipeline import box_scans
+
+from mdgd_pyg.report import OUTPUT_FILES
+
+
+def test_register_help_documents_exit_codes(capsys):
+    with pytest.raises(SystemExit) as exc:
+        run_cli(["register", "--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    for opt in ("--out", "--voxel-size", "--k", "--graph", "--sync", "--seed"):
+        assert opt in out
+    assert "Exit code 0" in " ".join(out.split()) and "3:" in out
+
+
+def test_register_needs_out(tmp_path, capsys):
+    assert run_cli(["register", str(tmp_path / "x.ply")]) == 2
+    assert "--out" in capsys.readouterr().err
+
+
+def test_register_folder_writes_all_outputs(tmp_path, capsys):
+    scans, gt = box_scans(1)
+    folder = tmp_path / "scans"
+    folder.mkdir()
+    for k, s in enumerate(scans):
+        np.save(folder / f"s{k}.npy", s)
+    (folder / "notes.md").write_text("not a scan: ignored when a folder is given")
+    out = tmp_path / "result"
+    code = run_cli(["register", str(folder), "--out", str(out), "--voxel-size", "0.05", "--max-keypoints", "1000",
+                    "--orient-normals", "--quiet", "--k", "2", "--graph", "sparse", "--sync", "hr-irls"])
+    cap = capsys.readouterr()
+    assert code == 0, cap.err
+    assert sorted(p.name for p in out.iterdir()) == sorted(OUTPUT_FILES)
+    assert "registered 3/3 scans" in cap.out and str(out) in cap.out
+    rep = json.loads((out / "report.json").read_text())
+    assert [s["name"] for s in rep["scans"]] == ["s0", "s1", "s2"]
+    from mdgd_pyg.io.poses import read_poses_json
+    from mdgd_pyg.metrics import relative_errors
+
+    poses = read_poses_json(out / "poses.json")
+    re, _ = relative_errors(np.stack([poses[f"s{k}"] for k in range(3)]), gt)
+    assert np.all(re < 1.0)
+
+
+def test_register_unknown_sync_method_is_one_line_error(tmp_path, capsys):
+    scans, _ = box_scans(1)
+    for k, s in enumerate(scans[:2]):
+        np.save(tmp_path / f"s{k}.npy", s)
+    code = run_cli(["register", str(tmp_path / "s0.npy"), str(tmp_path / "s1.npy"), "--out", str(tmp_path / "o"),
+                    "--sync", "no-such-method", "--voxel-size", "0.05", "--max-keypoints", "500", "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err
+    assert len([ln for ln in err.splitlines() if "error:" in ln]) == 1 and "no-such-method" in err
+
+
+@pytest.mark.slow
+def test_demo_runs_and_reports_accuracy(tmp_path, capsys):
+    out = tmp_path / "demo"
+    code = run_cli(["demo", "--out", str(out), "--quiet", "--max-keypoints", "2000"])
+    cap = capsys.readouterr()
+    assert code == 0, cap.err
+    assert "accuracy over all 28 scan pairs" in cap.out
+    assert "rotation error" in cap.out and "within 5 deg" in cap.out
+    line = next(ln for ln in cap.out.splitlines() if "within 5 deg" in ln)
+    assert line.strip().endswith("100%"), line
+    assert (out / "overview.png").is_file() and (out / "poses.json").is_file()
