@@ -12,7 +12,7 @@ import sys
 
 from mdgd_pyg.errors import MdgdError
 
-COMMANDS = ("register", "demo", "sync")  # module names under mdgd_pyg.commands, in help order
+COMMANDS = ("register", "demo", "sync", "train")  # module names under mdgd_pyg.commands, in help order
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,130 @@
+r"""Training pose graphs from a scene cache by analytic re-posing (METHOD.md §8, done once per scene instead of 150x).
+
+**Re-posing.** Give scan ``i`` a new frame by re-expressing its points as ``x' = A_i x`` (``A_i`` a random rigid
+motion). With scan->world poses ``P_i`` and ``T_ij = P_i^{-1} P_j`` (maps scan j into scan i):
+
+.. math::
+    P'_i = P_i A_i^{-1}, \qquad T'_{ij} = A_i\, T_{ij}\, A_j^{-1} = P_i'^{-1} P'_j ,
+
+exactly for exact inputs, and for *estimated* ``T_ij`` it is what the front end would have returned on the
+re-posed scans up to RANSAC randomness: descriptors (FPFH) are rigid-motion invariant, mutual NN is deterministic
+and RANSAC + Procrustes are equivariant, so matches, ICR and IPR do not change. ``A_i`` has a Haar-uniform rotation
+(:func:`mdgd_pyg.geometry.random_rotation`) and a translation uniform in ``[-trans_range, trans_range]^3`` times
+the scene extent (the authors: rotations up to 180 degrees, ``U[-3, 3]`` m for 3 m fragments).
+
+**Graph** (as :func:`mdgd_pyg.pipeline.register_scans` builds it at inference, so the network is trained on what
+it will see): directed top-k of the overlap score (``k_eff = int(min(k, N / 2))``), edges of failed registrations
+dropped, the largest connected component kept; ``edge_conf = [overlap, ICR, IPR]``, ``edge_weight =
+max(o, 1e-3) * inliers / 100`` (SGHR's prior, used by ``hr-irls``), ``scale`` = median measured translation
+(at least 10 voxels); spanning-tree initialiser over the graph's edges (``init_pose``, ``node_conf``, ``root``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from mdgd_pyg.data.pose_graph import PoseGraph
+from mdgd_pyg.errors import GraphError
+from mdgd_pyg.geometry import make_se3, random_rotation, se3_inverse
+
+__all__ = ["random_frame_changes", "repose", "noisy_overlap", "k_eff", "graph_from_cache"]
+
+
+def random_frame_changes(n: int, extent: float, generator: torch.Generator | None = None,
+                         trans_range: float = 0.5) -> Tensor:
+    """``n`` random frame changes ``A_i`` ``(n, 4, 4)`` float64: uniform rotation, translation
+    ``U[-trans_range, trans_range]^3 * extent``."""
+    R = random_rotation(n, generator=generator, dtype=torch.float64)
+    t = (2.0 * torch.rand(n, 3, generator=generator, dtype=torch.float64) - 1.0) * trans_range * float(extent)
+    return make_se3(R, t)
+
+
+def repose(rel_pose: Tensor, gt_pose: Tensor, A: Tensor) -> tuple[Tensor, Tensor]:
+    """Apply frame changes ``A (N, 4, 4)``: ``rel_pose (N, N, 4, 4)`` ``T_ij -> A_i T_ij A_j^{-1}`` and
+    ``gt_pose (N, 4, 4)`` ``P_i -> P_i A_i^{-1}`` (see the module docstring)."""
+    A = torch.as_tensor(A, dtype=torch.float64)
+    A_inv = se3_inverse(A)
+    rel = A[:, None] @ torch.as_tensor(rel_pose, dtype=torch.float64) @ A_inv[None, :]
+    return rel, torch.as_tensor(gt_pose, dtype=torch.float64) @ A_inv
+
+
+def noisy_overlap(gt_overlap, sigma: float, generator: torch.Generator | None = None) -> Tensor:
+    """GT overlap plus symmetric Gaussian noise, clipped to ``[0.01, 1]``, zero diagonal: ``(N, N)`` float64.
+
+    The stand-in score before the OverlapNet is trained (a predicted overlap is never exactly 0: a sigmoid).
+    """
+    o = torch.as_tensor(np.asarray(gt_overlap), dtype=torch.float64)
+    z = torch.randn(o.shape, generator=generator, dtype=torch.float64) * sigma
+    z = torch.triu(z, 1)
+    s = (o + z + z.T).clamp(0.01, 1.0)
+    s.fill_diagonal_(0.0)
+    return s
+
+
+def k_eff(k: int, n: int) -> int:
+    """MDGD's ``int(min(k, N / 2))``, at least 1 (as the pipeline)."""
+    return max(1, int(min(k, n / 2)))
+
+
+def _largest_component(n: int, ei: np.ndarray) -> np.ndarray:
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    A = coo_matrix((np.ones(ei.shape[1]), (ei[0], ei[1])), shape=(n, n))
+    _, lab = connected_components(A, directed=False)
+    return np.flatnonzero(lab == np.bincount(lab).argmax())
+
+
+def graph_from_cache(cache, score, k: int = 10, nodes=None, A: Tensor | None = None,
+                     min_nodes: int = 3) -> PoseGraph:
+    """One training/validation :class:`PoseGraph` of a scene cache (see the module docstring).
+
+    Args:
+        cache: a :class:`~mdgd_pyg.train.cache.SceneCache`.
+        score: ``(N, N)`` overlap score of the cache's scans (learned, or :func:`noisy_overlap`).
+        k: top-k partners. nodes: optional subset of scan indices to use (sorted; default all).
+        A: optional ``(n, 4, 4)`` frame changes for the used scans (:func:`random_frame_changes`); ``None`` keeps
+            the scans as cached.
+        min_nodes: raise :class:`~mdgd_pyg.errors.GraphError` when the largest component is smaller.
+
+    Returns:
+        a float64 :class:`PoseGraph` with ``gt_pose``, ``gt_overlap (E,)``, ``scan_ids (N,)`` (indices into the
+        cache) and ``voxel_size`` besides the attributes listed in the module docstring.
+    """
+    from mdgd_pyg.graph.construction import topk_edges
+    from mdgd_pyg.graph.spanning_tree import attach_tree_init, spanning_tree_init
+
+    ids = np.arange(cache.n) if nodes is None else np.asarray(nodes, dtype=np.int64)
+    sub = np.ix_(ids, ids)
+    S = torch.as_tensor(np.asarray(score, dtype=np.float64)[sub])
+    rel = torch.as_tensor(cache.rel_pose[sub], dtype=torch.float64)
+    gt = torch.as_tensor(cache.gt_pose[ids], dtype=torch.float64)
+    if A is not None:
+        rel, gt = repose(rel, gt, A)
+    ok = cache.ok[sub]
+    n = len(ids)
+    ei = topk_edges(S, k_eff(k, n)).numpy()
+    ei = ei[:, ok[ei[1], ei[0]]]  # edge s -> t needs the pair registered
+    if ei.shape[1] == 0:
+        raise GraphError(f"{cache.name}: no registered pair among the top-k edges")
+    keep = _largest_component(n, ei)
+    if len(keep) < min_nodes:
+        raise GraphError(f"{cache.name}: largest component of the top-k graph has {len(keep)} scans (< {min_nodes})")
+    remap = np.full(n, -1)
+    remap[keep] = np.arange(len(keep))
+    ei = ei[:, remap[ei[0]] >= 0]
+    s, t = ei
+    rel_e = rel[t, s]  # T_ts maps s into t
+    o = S[t, s]
+    conf = torch.stack((o, torch.as_tensor(cache.icr[sub][t, s]), torch.as_tensor(cache.ipr[sub][t, s])), 1)
+    weight = o.clamp_min(1e-3) * torch.as_tensor(cache.n_inliers[sub][t, s], dtype=torch.float64).clamp_min(1) / 100
+    scale = max(float(rel_e[:, :3, 3].norm(dim=1).median()), 10.0 * cache.voxel_size)
+    g = PoseGraph.from_measurements(
+        len(keep), np.stack((remap[s], remap[t])), rel_e, edge_conf=conf, gt_pose=gt[keep], scale=scale,
+        dtype=torch.float64, edge_weight=weight,
+        gt_overlap=torch.as_tensor(cache.gt_overlap[sub][t, s], dtype=torch.float64),
+        scan_ids=torch.as_tensor(ids[keep]), voxel_size=torch.tensor([cache.voxel_size], dtype=torch.float64),
+    )  # fmt: skip
+    return attach_tree_init(g, spanning_tree_init(g))

@@ -1,0 +1,89 @@
+r"""Training data from scene caches: pooled overlap pairs (stage 1) and a PyG dataset of pose graphs (stage 2).
+
+* :func:`overlap_pairs`: every pair ``u != v`` of every cached scene as one row of
+  :func:`~mdgd_pyg.train.features.overlap_features` with its GT overlap. Stage 1 trains on random mini-batches of
+  these rows (the authors use one scene's ``N^2`` pairs per step; the per-pair network is the same, pooled
+  batches just mix scenes).
+* :class:`PoseGraphDataset`: item ``idx`` is a freshly re-posed graph of scene ``idx % S`` (``S`` scenes),
+  deterministic in ``(seed, idx)``: new frame changes, optionally a random subset of the scans (more graph sizes
+  and neighbourhoods from few scenes) and, without a learned score, a newly noised GT overlap. Items are built on
+  access (a few ms each), so the dataset holds no graphs in memory.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch_geometric.data import Dataset
+
+from mdgd_pyg.errors import GraphError
+from mdgd_pyg.train.augment import graph_from_cache, noisy_overlap, random_frame_changes
+from mdgd_pyg.train.features import overlap_features
+
+__all__ = ["overlap_pairs", "PoseGraphDataset"]
+
+
+def overlap_pairs(caches: Sequence) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``X (P, D)`` float32 features, ``y (P,)`` float32 GT overlaps, ``scene (P,)`` long, over all ordered pairs
+    ``u != v`` of all caches."""
+    xs, ys, ss = [], [], []
+    for k, c in enumerate(caches):
+        f = overlap_features(c.stats())
+        off = ~np.eye(c.n, dtype=bool)
+        xs.append(f[off])
+        ys.append(c.gt_overlap[off])
+        ss.append(np.full(int(off.sum()), k))
+    return (torch.from_numpy(np.concatenate(xs)).float(), torch.from_numpy(np.concatenate(ys)).float(),
+            torch.from_numpy(np.concatenate(ss)).long())
+
+
+class PoseGraphDataset(Dataset):
+    r"""Re-posed training pose graphs of scene caches (see the module docstring).
+
+    Args:
+        caches: :class:`~mdgd_pyg.train.cache.SceneCache` list.
+        scores: optional ``(N, N)`` overlap score per cache (e.g. the frozen OverlapNet's); ``None``: GT overlap
+            plus ``N(0, overlap_noise^2)`` per item.
+        repeats: items per scene (``len = repeats * len(caches)``).
+        k: top-k partners. trans_range: translation of the frame changes in scene extents.
+        subsample: probability of using a random subset of ``[min_nodes, N]`` scans instead of all.
+        repose: apply random frame changes (``False``: scans as cached, e.g. for debugging).
+        seed: base seed; item ``idx`` uses ``seed * 1_000_003 + idx``.
+    """
+
+    def __init__(self, caches: Sequence, scores: Sequence | None = None, repeats: int = 100, k: int = 10,
+                 trans_range: float = 0.5, overlap_noise: float = 0.1, subsample: float = 0.5, min_nodes: int = 4,
+                 repose: bool = True, seed: int = 0):
+        super().__init__(None)
+        if not caches:
+            raise ValueError("PoseGraphDataset needs at least one scene cache")
+        if scores is not None and len(scores) != len(caches):
+            raise ValueError(f"{len(scores)} scores for {len(caches)} caches")
+        self.caches, self.scores = list(caches), None if scores is None else [np.asarray(s) for s in scores]
+        self.repeats, self.k, self.trans_range = int(repeats), int(k), float(trans_range)
+        self.overlap_noise, self.subsample, self.min_nodes = float(overlap_noise), float(subsample), int(min_nodes)
+        self.repose, self.seed = bool(repose), int(seed)
+
+    def len(self) -> int:
+        return self.repeats * len(self.caches)
+
+    def get(self, idx: int):
+        c = self.caches[idx % len(self.caches)]
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + int(idx))
+        for attempt in range(5):
+            nodes = np.arange(c.n)
+            if c.n > self.min_nodes and float(torch.rand((), generator=g)) < self.subsample:
+                m = int(torch.randint(self.min_nodes, c.n + 1, (), generator=g))
+                nodes = np.sort(torch.randperm(c.n, generator=g)[:m].numpy())
+            if self.scores is not None and attempt < 4:
+                score = self.scores[idx % len(self.caches)]
+            else:  # also the fallback when the learned score leaves no usable component
+                score = noisy_overlap(c.gt_overlap, self.overlap_noise, g).numpy()
+            A = random_frame_changes(len(nodes), c.extent, g, self.trans_range) if self.repose else None
+            try:
+                return graph_from_cache(c, score, self.k, nodes=nodes, A=A)
+            except GraphError:
+                continue
+        raise GraphError(f"{c.name}: no usable top-k graph in 5 draws; the scene's registrations mostly failed")
