@@ -32,7 +32,7 @@ def refine_translations(rot: Tensor, trans: Tensor, edge_index: Tensor, rel_tran
         rot: ``(N, 3, 3)`` scan->world rotations ``R_i``. trans: ``(N, 3)`` coarse translations ``t^c_i``.
         edge_index: ``(2, E)`` ``[s, t]``. rel_trans: ``(E, 3)`` relative translations ``t_ts`` (frame of ``t``).
         weight: ``(E,)`` non-negative edge weights ``w_e``. batch: ``(N,)`` graph of each node (one graph if None).
-        ridge: ``λ·mean(w)`` is added to the diagonal so that graphs that are not connected (several gauges) still
+        ridge: ``λ·max(mean(w), 1)`` is added to the diagonal so that graphs that are not connected (several gauges) still
             solve; it biases a connected graph's solution only by O(λ).
 
     Returns:
@@ -65,7 +65,8 @@ def refine_translations(rot: Tensor, trans: Tensor, edge_index: Tensor, rel_tran
     # selects the mean-zero correction exactly. Padding rows get 1 on the diagonal (delta = 0 there).
     maskf = mask.to(trans.dtype)
     L = L + maskf[:, :, None] * maskf[:, None, :] / counts.clamp_min(1).to(trans.dtype)[:, None, None]
-    lam = ridge * (w.mean() if w.numel() else w.new_ones(()))
+    # Floored at lambda itself: with every weight near 0 a purely relative ridge vanishes and L turns singular.
+    lam = ridge * (w.mean().clamp_min(1.0) if w.numel() else w.new_ones(()))
     eye = torch.eye(M, dtype=trans.dtype, device=trans.device)
     diag = maskf * lam.detach() + (1 - maskf)
     L = L + eye * diag[:, :, None]
