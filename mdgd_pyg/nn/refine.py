@@ -32,8 +32,8 @@ def refine_translations(rot: Tensor, trans: Tensor, edge_index: Tensor, rel_tran
         rot: ``(N, 3, 3)`` scan->world rotations ``R_i``. trans: ``(N, 3)`` coarse translations ``t^c_i``.
         edge_index: ``(2, E)`` ``[s, t]``. rel_trans: ``(E, 3)`` relative translations ``t_ts`` (frame of ``t``).
         weight: ``(E,)`` non-negative edge weights ``w_e``. batch: ``(N,)`` graph of each node (one graph if None).
-        ridge: ``λ·max(mean(w), 1)`` is added to the diagonal so that graphs that are not connected (several gauges) still
-            solve; it biases a connected graph's solution only by O(λ).
+        ridge: ``λ·max(mean(w), 1)`` is added to the diagonal so that graphs that are not connected (several
+            gauges) still solve; it biases a connected graph's solution only by O(λ).
 
     Returns:
         ``(N, 3)`` refined translations ``t_i``; nodes without edges keep ``t^c_i``.
