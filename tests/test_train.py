@@ -307,3 +307,23 @@ def test_tiny_recipe_end_to_end(tmp_path, one_thread):
     prov2 = run_recipe(Recipe.tiny(), cache_dir=tmp_path / "cache", out_dir=out, stages=("sync",), command="again",
                        progress=False)
     assert len(prov2["runs"]) == 2 and "overlap" in prov2["stages"]
+
+
+def test_perturb_init_moves_every_pose_but_the_root_and_is_seeded():
+    from mdgd_pyg.data.pose_graph import PoseGraph
+    from mdgd_pyg.geometry import geodesic_angle, make_se3, random_rotation
+    from mdgd_pyg.train.dataset import perturb_init
+
+    gen = torch.Generator().manual_seed(1)
+    P = make_se3(random_rotation(6, generator=gen), torch.randn(6, 3, generator=gen, dtype=torch.float64))
+    g = PoseGraph.from_measurements(6, [[0, 1, 2], [1, 2, 3]], torch.eye(4).repeat(3, 1, 1), init_pose=P,
+                                    scale=2.0, dtype=torch.float64)
+    g.root = torch.tensor([2])
+    a = perturb_init(g, 5.0, torch.Generator().manual_seed(0))
+    b = perturb_init(g, 5.0, torch.Generator().manual_seed(0))
+    ang = torch.rad2deg(geodesic_angle(a.init_pose[:, :3, :3], g.init_pose[:, :3, :3]))
+    assert torch.equal(a.init_pose, b.init_pose)
+    assert torch.equal(a.init_pose[2], g.init_pose[2])
+    others = torch.tensor([0, 1, 3, 4, 5])
+    assert (ang[others] > 0).all() and (ang[others] < 30).all()
+    assert torch.equal(g.init_pose, P)  # the input graph is not modified

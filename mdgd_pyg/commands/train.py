@@ -40,6 +40,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--max-keypoints", type=int, default=None, help="keypoints per scan (full recipe: 3000)")
     p.add_argument("--overlap-steps", type=int, default=None, help="stage 1 steps (full recipe: 800)")
     p.add_argument("--sync-steps", type=int, default=None, help="stage 2 steps (full recipe: 6000)")
+    p.add_argument("--init-noise-deg", type=float, default=None,
+                   help="stage 2: perturb the spanning-tree init of training graphs by this many degrees (default 0)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(run=run)
     return p
@@ -65,6 +67,8 @@ def recipe_from_args(args):
         over["overlap"] = replace(over.get("overlap", r.overlap), steps=args.overlap_steps)
     if args.sync_steps is not None:
         over["sync"] = replace(over.get("sync", r.sync), steps=args.sync_steps)
+    if args.init_noise_deg is not None:
+        over["init_noise_deg"] = args.init_noise_deg
     if over:
         r = replace(r, **over)
         if r.name in ("full", "quick") and any(k not in ("workers",) for k in over):

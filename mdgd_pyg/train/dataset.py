@@ -22,7 +22,26 @@ from mdgd_pyg.errors import GraphError
 from mdgd_pyg.train.augment import graph_from_cache, noisy_overlap, random_frame_changes
 from mdgd_pyg.train.features import overlap_features
 
-__all__ = ["overlap_pairs", "PoseGraphDataset"]
+__all__ = ["overlap_pairs", "PoseGraphDataset", "perturb_init"]
+
+
+def perturb_init(graph, noise_deg: float, generator: torch.Generator):
+    """Rotate every non-root initial pose by a random axis and an angle ``|N(0, noise_deg)|`` and shift its
+    translation by ``N(0, (noise_deg/60) * scale)`` per axis: a training-time augmentation so that the network
+    cannot score well by copying its spanning-tree initialiser (root kept: it fixes the gauge)."""
+    from mdgd_pyg.geometry import make_se3, so3_exp
+
+    n = graph.num_nodes
+    dt = graph.init_pose.dtype
+    axis = torch.nn.functional.normalize(torch.randn(n, 3, generator=generator, dtype=torch.float64), dim=-1)
+    ang = torch.randn(n, 1, generator=generator, dtype=torch.float64).abs() * noise_deg * torch.pi / 180
+    dt_ = torch.randn(n, 3, generator=generator, dtype=torch.float64) * (noise_deg / 60) * float(graph.scale)
+    root = int(graph.root) if getattr(graph, "root", None) is not None else 0
+    ang[root], dt_[root] = 0, 0
+    D = make_se3(so3_exp(axis * ang), dt_).to(dt)
+    out = graph.clone()
+    out.init_pose = D @ graph.init_pose
+    return out
 
 
 def overlap_pairs(caches: Sequence) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -55,7 +74,7 @@ class PoseGraphDataset(Dataset):
 
     def __init__(self, caches: Sequence, scores: Sequence | None = None, repeats: int = 100, k: int = 10,
                  trans_range: float = 0.5, overlap_noise: float = 0.1, subsample: float = 0.5, min_nodes: int = 4,
-                 repose: bool = True, seed: int = 0):
+                 repose: bool = True, init_noise_deg: float = 0.0, seed: int = 0):
         super().__init__(None)
         if not caches:
             raise ValueError("PoseGraphDataset needs at least one scene cache")
@@ -65,6 +84,7 @@ class PoseGraphDataset(Dataset):
         self.repeats, self.k, self.trans_range = int(repeats), int(k), float(trans_range)
         self.overlap_noise, self.subsample, self.min_nodes = float(overlap_noise), float(subsample), int(min_nodes)
         self.repose, self.seed = bool(repose), int(seed)
+        self.init_noise_deg = float(init_noise_deg)
 
     def len(self) -> int:
         return self.repeats * len(self.caches)
@@ -83,7 +103,8 @@ class PoseGraphDataset(Dataset):
                 score = noisy_overlap(c.gt_overlap, self.overlap_noise, g).numpy()
             A = random_frame_changes(len(nodes), c.extent, g, self.trans_range) if self.repose else None
             try:
-                return graph_from_cache(c, score, self.k, nodes=nodes, A=A)
+                graph = graph_from_cache(c, score, self.k, nodes=nodes, A=A)
             except GraphError:
                 continue
+            return perturb_init(graph, self.init_noise_deg, g) if self.init_noise_deg > 0 else graph
         raise GraphError(f"{c.name}: no usable top-k graph in 5 draws; the scene's registrations mostly failed")

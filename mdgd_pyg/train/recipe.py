@@ -60,6 +60,7 @@ class Recipe:
     repeats: int = 1000  # dataset length per scene (items are re-drawn on access, so only an upper bound)
     trans_range: float = 0.5
     subsample: float = 0.5
+    init_noise_deg: float = 0.0  # perturb the spanning-tree init in training so that copying it is not optimal
     val_graphs_per_scene: int = 3
     workers: int = 2
     seed: int = 0
@@ -280,7 +281,7 @@ def run_sync_stage(r: Recipe, overlap_model, train: Sequence[SceneCache], val: S
     overlap_model.eval()
     scores = [predict_overlap(c.stats(), overlap_model) for c in train]
     ds = PoseGraphDataset(train, scores, repeats=r.repeats, k=r.k, trans_range=r.trans_range,
-                          subsample=r.subsample, seed=r.seed)
+                          subsample=r.subsample, init_noise_deg=r.init_noise_deg, seed=r.seed)
     val_scores = [predict_overlap(c.stats(), overlap_model) for c in val]
     val_graphs = _val_graphs(val, val_scores, r, r.val_graphs_per_scene)
     torch.manual_seed(r.sync.seed)
