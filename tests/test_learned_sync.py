@@ -21,11 +21,8 @@ WEIGHTS = Path(__file__).resolve().parents[1] / "mdgd_pyg" / "weights" / "sync.p
 
 
 @pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+def _one_thread(one_thread):
+    """Every test here runs on one torch thread (the shared ``one_thread`` fixture)."""
 
 
 @pytest.fixture(scope="module")

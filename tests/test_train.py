@@ -275,16 +275,6 @@ def test_command_recipe_overrides():
 # ---------------------------------------------------------------------------------------------------------------
 # End to end (real front end on tiny generated scenes)
 # ---------------------------------------------------------------------------------------------------------------
-@pytest.fixture
-def one_thread():
-    """The recipe's own setting (``mdgd train --threads 1``): on a busy 2-core machine two intra-op threads make
-    the small graph networks many times slower."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
-
 @pytest.mark.slow
 def test_tiny_recipe_end_to_end(tmp_path, one_thread):
     from mdgd_pyg.train.recipe import Recipe, run_recipe

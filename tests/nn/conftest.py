@@ -39,12 +39,8 @@ def random_pose_graph(n: int = 8, k: int = 3, rot_noise: float = 0.05, trans_noi
 
 
 @pytest.fixture(autouse=True)
-def _one_thread():
-    """These tests run many tiny ops, where intra-op threads only add overhead (and stall on a busy machine)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+def _one_thread(one_thread):
+    """Every network test runs on one torch thread (the shared ``one_thread`` fixture)."""
 
 
 @pytest.fixture
