@@ -244,3 +244,12 @@ def test_three_kitchen_fragments():
     re, te = relative_errors(r.poses, kf.gt_poses[:3])
     # The kitchen GT itself is good to about 1 deg / 4 cm (FINDINGS §2).
     assert np.all(re < 3.0) and np.all(te < 0.1), (re, te)
+
+
+def test_register_scans_is_exported_at_the_top_level():
+    import mdgd_pyg
+    from mdgd_pyg.pipeline import RegistrationResult, register_scans
+
+    assert mdgd_pyg.register_scans is register_scans and mdgd_pyg.RegistrationResult is RegistrationResult
+    with pytest.raises(AttributeError):
+        mdgd_pyg.no_such_name  # noqa: B018
