@@ -629,9 +629,10 @@ def _build_graph(n: int, used: list[tuple[int, int]], records: dict, score: np.n
     ``sparse``: the directed top-k edges whose pair registered (``u`` choosing ``v`` is the edge ``v -> u``, both
     directions when both chose each other, as MDGD); ``full`` / ``pruned``: both directions of every used pair.
     ``edge_conf = [overlap, ICR, IPR]``; ``edge_weight = overlap * inliers / 100`` (SGHR's prior weight);
-    ``scale`` = median measured translation, floored at 10 voxels.
+    ``scale``: :func:`~mdgd_pyg.graph.construction.translation_scale` (median measured translation, >= 10 voxels).
     """
     from mdgd_pyg.data.pose_graph import PoseGraph
+    from mdgd_pyg.graph.construction import translation_scale
 
     ok = set(used)
     if mode == "sparse":
@@ -652,7 +653,7 @@ def _build_graph(n: int, used: list[tuple[int, int]], records: dict, score: np.n
         weight.append(max(score[s, t], 1e-3) * max(rec.n_inliers, 1) / 100.0)
     rel = np.stack(rel)
     ei = np.array(edges, dtype=np.int64).T.reshape(2, -1)
-    scale = max(float(np.median(np.linalg.norm(rel[:, :3, 3], axis=1))), 10 * voxel_size)
+    scale = translation_scale(rel, voxel_size)
     return PoseGraph.from_measurements(
         n, ei, rel, edge_conf=np.array(conf), scale=scale, dtype=torch.float64,
         edge_weight=torch.tensor(weight, dtype=torch.float64),

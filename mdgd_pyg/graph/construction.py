@@ -25,6 +25,7 @@ from mdgd_pyg.errors import GraphError
 from mdgd_pyg.geometry import se3_apply, se3_inverse
 
 __all__ = [
+    "translation_scale",
     "full_pairs",
     "topk_edges",
     "unique_pairs",
@@ -185,3 +186,14 @@ def build_pose_graph(
         n, edge_index, rel, edge_conf=None if edge_conf is None else torch.as_tensor(edge_conf)[pid],
         gt_pose=gt_pose, dtype=dtype, **extra,
     )
+
+
+def translation_scale(rel_pose, voxel_size: float | None = None) -> float:
+    """A scene's translation scale: median ``|t|`` of its measured relative poses ``(E, 4, 4)`` (the lower middle
+    value for even ``E``, torch's median), at least 10 voxels when ``voxel_size`` is given; 1 when every translation
+    is zero. Networks see translations divided by it, so one model serves rooms and objects."""
+    t = torch.as_tensor(rel_pose, dtype=torch.float64)[:, :3, 3].norm(dim=1)
+    s = float(t.median()) if t.numel() else 0.0
+    if voxel_size is not None:
+        s = max(s, 10.0 * float(voxel_size))
+    return s if s > 0 else 1.0

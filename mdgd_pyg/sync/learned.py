@@ -32,6 +32,7 @@ from torch import Tensor
 from mdgd_pyg.data.pose_graph import EDGE_CONF_NAMES, PoseGraph
 from mdgd_pyg.errors import GraphError
 from mdgd_pyg.geometry import make_se3, project_to_so3
+from mdgd_pyg.graph.construction import translation_scale as derive_scale  # the scale rule, re-exported
 from mdgd_pyg.sync.api import register_method, synchronize_components
 from mdgd_pyg.sync.problem import SyncOutput, SyncProblem
 
@@ -55,16 +56,6 @@ def set_default_sync_model(model: torch.nn.Module | None) -> None:
     _DEFAULT_MODEL.pop("sync", None)
     if model is not None:
         _DEFAULT_MODEL["sync"] = model
-
-
-def derive_scale(rel_pose: Tensor, voxel_size: float | None = None) -> float:
-    """Translation scale of a scene: median ``|t|`` of the measured relative poses ``(E, 4, 4)``, at least 10 voxels
-    (when ``voxel_size`` is given); 1 when every translation is zero."""
-    t = torch.as_tensor(rel_pose, dtype=torch.float64)[:, :3, 3].norm(dim=1)
-    s = float(t.median()) if t.numel() else 0.0
-    if voxel_size is not None:
-        s = max(s, 10.0 * float(voxel_size))
-    return s if s > 0 else 1.0
 
 
 def _graph_attr(graph, name: str):

@@ -93,7 +93,7 @@ def graph_from_cache(cache, score, k: int = 10, nodes=None, A: Tensor | None = N
         a float64 :class:`PoseGraph` with ``gt_pose``, ``gt_overlap (E,)``, ``scan_ids (N,)`` (indices into the
         cache) and ``voxel_size`` besides the attributes listed in the module docstring.
     """
-    from mdgd_pyg.graph.construction import topk_edges
+    from mdgd_pyg.graph.construction import topk_edges, translation_scale
     from mdgd_pyg.graph.spanning_tree import attach_tree_init, spanning_tree_init
 
     ids = np.arange(cache.n) if nodes is None else np.asarray(nodes, dtype=np.int64)
@@ -120,7 +120,7 @@ def graph_from_cache(cache, score, k: int = 10, nodes=None, A: Tensor | None = N
     o = S[t, s]
     conf = torch.stack((o, torch.as_tensor(cache.icr[sub][t, s]), torch.as_tensor(cache.ipr[sub][t, s])), 1)
     weight = o.clamp_min(1e-3) * torch.as_tensor(cache.n_inliers[sub][t, s], dtype=torch.float64).clamp_min(1) / 100
-    scale = max(float(rel_e[:, :3, 3].norm(dim=1).median()), 10.0 * cache.voxel_size)
+    scale = translation_scale(rel_e, cache.voxel_size)
     g = PoseGraph.from_measurements(
         len(keep), np.stack((remap[s], remap[t])), rel_e, edge_conf=conf, gt_pose=gt[keep], scale=scale,
         dtype=torch.float64, edge_weight=weight,
