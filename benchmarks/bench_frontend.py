@@ -35,6 +35,7 @@ from mdgd_pyg.frontend.matching import (
 from mdgd_pyg.frontend.pairwise import register_pair
 from mdgd_pyg.geometry import geodesic_angle, relative_pose
 from mdgd_pyg.io.scans import read_scan
+from mdgd_pyg.metrics import topk_recall
 
 
 def load(name: str):
@@ -55,17 +56,6 @@ def own_overlap(F, P, v):
         fb = (cKDTree(F[i].points).query(pb)[0] < 3 * v).mean()
         ov[i, j] = ov[j, i] = max(fa, fb)
     return ov
-
-
-def topk_recall(score: np.ndarray, ov: np.ndarray, k: int) -> float:
-    n = len(ov)
-    out = []
-    for u in range(n):
-        others = [w for w in range(n) if w != u]
-        a = set(sorted(others, key=lambda w: -score[u, w])[:k])
-        b = set(sorted(others, key=lambda w: -ov[u, w])[:k])
-        out.append(len(a & b) / k)
-    return float(np.mean(out))
 
 
 def errors(T, T_gt):

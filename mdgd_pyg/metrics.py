@@ -30,6 +30,7 @@ from mdgd_pyg.geometry import geodesic_angle, matrix_to_quaternion, project_to_s
 from mdgd_pyg.io.logs import PairLog
 
 __all__ = [
+    "topk_recall",
     "RecallResult",
     "registration_recall",
     "scene_mean_recall",
@@ -326,3 +327,16 @@ def absolute_errors(pred_poses, gt_poses, align: str = "anchor", anchor: int = 0
     trans = np.full(len(Pp), np.nan)
     rot[ok], trans[ok] = _rot_trans_errors(G @ Pp[ok], Pg[ok])
     return rot, trans
+
+
+def topk_recall(score: np.ndarray, gt: np.ndarray, k: int) -> float:
+    """Overlap top-k recall (METHOD.md §9): mean over scans of ``|topk(score row) ∩ topk(gt row)| / k_eff`` with
+    ``k_eff = int(min(k, N/2))``, self excluded, ties to the lower index."""
+    n = score.shape[0]
+    ke = max(1, int(min(k, n / 2)))
+    s, g = np.array(score, dtype=np.float64), np.array(gt, dtype=np.float64)
+    np.fill_diagonal(s, -np.inf)
+    np.fill_diagonal(g, -np.inf)
+    a = np.argsort(-s, axis=1, kind="stable")[:, :ke]
+    b = np.argsort(-g, axis=1, kind="stable")[:, :ke]
+    return float(np.mean([len(set(a[u]) & set(b[u])) / ke for u in range(n)]))

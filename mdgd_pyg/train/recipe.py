@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from mdgd_pyg.metrics import topk_recall  # re-exported: the recipe's overlap metric
 from mdgd_pyg.train.cache import FrontendConfig, SceneCache, SceneSpec, cache_scenes, load_caches
 from mdgd_pyg.train.loops import OverlapConfig, SyncConfig
 
@@ -115,18 +116,6 @@ def prepare_caches(r: Recipe, cache_dir: str | Path = "runs/cache",
 # ---------------------------------------------------------------------------------------------------------------
 # Metrics
 # ---------------------------------------------------------------------------------------------------------------
-def topk_recall(score: np.ndarray, gt: np.ndarray, k: int) -> float:
-    """Mean over scans of ``|topk(score row) ∩ topk(gt row)| / k_eff``, ``k_eff = int(min(k, N/2))``, self excluded."""
-    n = score.shape[0]
-    ke = max(1, int(min(k, n / 2)))
-    s, g = np.array(score, dtype=np.float64), np.array(gt, dtype=np.float64)
-    np.fill_diagonal(s, -np.inf)
-    np.fill_diagonal(g, -np.inf)
-    a = np.argsort(-s, axis=1, kind="stable")[:, :ke]
-    b = np.argsort(-g, axis=1, kind="stable")[:, :ke]
-    return float(np.mean([len(set(a[u]) & set(b[u])) / ke for u in range(n)]))
-
-
 def _scores(c: SceneCache, overlap_model) -> dict[str, np.ndarray]:
     from mdgd_pyg.pipeline import count_overlap_score
     from mdgd_pyg.weights import predict_overlap
