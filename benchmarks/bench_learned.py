@@ -49,7 +49,7 @@ import bench_real  # noqa: E402
 import bench_sync  # noqa: E402
 
 from mdgd_pyg.data.pose_graph import PoseGraph  # noqa: E402
-from mdgd_pyg.sync.api import METHODS, register_method  # noqa: E402
+from mdgd_pyg.sync.api import register_method  # noqa: E402
 from mdgd_pyg.sync.learned import learned_synchronize, set_default_sync_model  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -57,9 +57,11 @@ DATA = ROOT.parent / "shared" / "data"
 SECTIONS = ("synth", "semireal", "real", "overlap", "ablation", "time", "inputs")
 CLASSICAL = ("hr-irls", "rotavg", "eig-se3", "l1-irls", "hara", "gtsam")
 ABLATIONS = {"mdgd w/o IPR": {"drop_conf": ("ipr",)}, "mdgd w/o ICR": {"drop_conf": ("icr",)},
-             "mdgd w/o refinement": {"refine": False}}
-# Not in the paper: the network's poses and edge weights polished by 20 rounds of classical IRLS (learned.py).
-VARIANTS = {"mdgd + IRLS polish": {"polish": 20}}
+             "mdgd w/o refinement": {"refine": False},
+             "mdgd w/o rotation refinement": {"rot_refine_iters": 0},
+             # Not in the paper: the network's poses and edge weights polished by 20 rounds of classical IRLS.
+             "mdgd + IRLS polish": {"polish": 20}}
+VARIANTS: dict[str, dict] = {}  # extra rows of the main tables (none today)
 HELD_OUT_SEED = 200_000
 GRAPHS = ("full", "pruned", "sparse")
 K = 10
@@ -269,11 +271,6 @@ def run_semireal(models: Models, methods: Sequence[str], scenes: int | None, see
 # ---------------------------------------------------------------------------------------------------------------
 # Real scans through the pipeline
 # ---------------------------------------------------------------------------------------------------------------
-@register_method("mdgd+polish")  # this benchmark only: the pipeline takes a method name, not options
-def _mdgd_polish(prob, **opts):
-    return METHODS["mdgd"](prob, **{**VARIANTS["mdgd + IRLS polish"], **opts})
-
-
 @register_method("tree+polish")  # control: the polish from the spanning-tree init, SGHR's prior weights
 def _tree_polish(prob, **opts):
     from mdgd_pyg.sync.learned import _polish, component_graph
@@ -281,13 +278,12 @@ def _tree_polish(prob, **opts):
 
     init = component_graph(prob).init_pose.double().numpy()
     prior = np.asarray(prob.graph.prior_weight, dtype=np.float64)[prob.edge_ids]
-    return SyncOutput(_polish(prob, init, prior, VARIANTS["mdgd + IRLS polish"]["polish"]))
+    return SyncOutput(_polish(prob, init, prior, ABLATIONS["mdgd + IRLS polish"]["polish"]))
 
 
 CONTROLS = ("tree+polish",)
 
 REAL_CONFIGS = {"ours: learned overlap + mdgd": ("learned", "mdgd"),
-                "learned overlap + mdgd + IRLS polish": ("learned", "mdgd+polish"),
                 "learned overlap + hr-irls": ("learned", "hr-irls"),
                 "count overlap + hr-irls": ("count", "hr-irls")}
 
@@ -586,7 +582,7 @@ def table_overlap(res: dict) -> str:
 
 
 def table_ablation(semi: dict | None, synth: dict | None) -> str:
-    rows = ["mdgd", *ABLATIONS, "mdgd + IRLS polish", *CONTROLS, "hr-irls"]
+    rows = ["mdgd", *ABLATIONS, *CONTROLS, "hr-irls"]
     lines = []
     if semi:
         lines += ["Semi-real 3DMatch, RR % (3DMatch / 3DLoMatch):", "",

@@ -4,7 +4,7 @@ from mdgd_pyg.nn.conv import ConfidenceAttentionConv
 from mdgd_pyg.nn.losses import MotionLoss, loss_pairs, motion_loss, overlap_loss
 from mdgd_pyg.nn.mlp import MLP, GRUCell, InvertedResidual
 from mdgd_pyg.nn.overlap_net import OverlapNet
-from mdgd_pyg.nn.refine import refine_translations
+from mdgd_pyg.nn.refine import refine_rotations, refine_translations
 from mdgd_pyg.nn.sync_net import MotionSyncNet, SyncOutput, SyncRound
 from mdgd_pyg.nn.updates import AbsoluteUpdate, RelativeUpdate
 
@@ -14,6 +14,7 @@ __all__ = [
     "GRUCell",
     "InvertedResidual",
     "OverlapNet",
+    "refine_rotations",
     "refine_translations",
     "MotionSyncNet",
     "SyncOutput",

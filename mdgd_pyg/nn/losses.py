@@ -3,7 +3,9 @@ r"""Training losses of MDGD (METHOD.md §7), on pose graphs.
 Per round ``i = 0..T-1`` with discount ``γ^{T-1-i}`` (the last round has weight 1), with
 ``R_ij = R_i^T R_j`` and ``t_ij = R_i^T (t_j - t_i)`` the relative pose ``P_i^{-1} P_j`` of scan->world poses:
 
-* rotation: ``mean|R_i^T R_j - R^gt_ij|`` over pairs + ``mean|R̂_ts - R^gt_ts|`` over edges;
+* rotation: ``mean|R_i^T R_j - R^gt_ij|`` over pairs + ``mean|R̂_ts - R^gt_ts|`` over edges; with the rotation
+  refinement on (``MotionSyncNet(rot_refine_iters > 0)``) the first term is on the refined rotations and the same
+  term on the rotation head's output is added (weight ``coarse_weight``), like the two translation terms;
 * translation (``R`` detached in the compositions): ``mean|t_ij - t^gt_ij|`` for the refined and for the coarse
   translations over pairs + ``mean|t̂_ts - t^gt_ts|`` over edges;
 * total ``L = L_rot + β L_tr`` (γ = 0.8, β = 0.2);
@@ -90,8 +92,9 @@ def motion_loss(out: SyncOutput, graph, gamma: float = 0.8, beta: float = 0.2, r
     Args:
         out: the network output (``out.rounds``; a single round when empty). graph: the input graph or batch.
         gamma: round discount. beta: translation weight. rel_weight: weight of the relative-head terms.
-        coarse_weight: weight of the coarse-translation term. pairs: ``(2, P)`` composition pairs
-            (:func:`loss_pairs` when ``None``). normalize_translation: divide translation errors by ``graph.scale``.
+        coarse_weight: weight of the coarse-translation term (and of the coarse-rotation term, when present).
+            pairs: ``(2, P)`` composition pairs (:func:`loss_pairs` when ``None``).
+        normalize_translation: divide translation errors by ``graph.scale``.
     """
     gt = graph.gt_pose.to(out.rot.dtype)
     R_gt, t_gt = gt[:, :3, :3], gt[:, :3, 3]
@@ -118,6 +121,9 @@ def motion_loss(out: SyncOutput, graph, gamma: float = 0.8, beta: float = 0.2, r
         wk = gamma ** (T - 1 - k)
         Rp, _ = _relative(r.rot, r.trans, i, j)
         rot_k = (Rp - Rp_gt).abs().mean() + rel_weight * (r.rel_rot - Re_gt).abs().mean()
+        if r.rot_coarse is not None:  # the head's rotations before the refinement
+            Rpc, _ = _relative(r.rot_coarse, r.trans, i, j)
+            rot_k = rot_k + coarse_weight * (Rpc - Rp_gt).abs().mean()
         Rd = r.rot.detach()
         _, tp = _relative(Rd, r.trans, i, j)
         _, tpc = _relative(Rd, r.trans_coarse, i, j)

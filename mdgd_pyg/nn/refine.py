@@ -1,8 +1,8 @@
-r"""Differentiable weighted least-squares translation refinement (MDGD's "position refinement", METHOD.md §6.6).
+r"""Differentiable weighted least-squares refinements of MotionSyncNet's poses.
 
-In the library's scan->world convention an edge ``s -> t`` with relative translation ``t_ts`` (``T_ts`` maps s into
-t) says ``P_s = P_t T_ts``, i.e. ``t_s = R_t t_ts + t_t``. With rotations ``R`` held fixed the refined
-translations minimise
+**Translations** (MDGD's "position refinement", METHOD.md §6.6). In the library's scan->world convention an edge
+``s -> t`` with relative translation ``t_ts`` (``T_ts`` maps s into t) says ``P_s = P_t T_ts``, i.e.
+``t_s = R_t t_ts + t_t``. With rotations ``R`` held fixed the refined translations minimise
 
 .. math::
     \sum_{e = (s \to t)} w_e \,\lVert t_s - t_t - R_t \hat t_{ts} \rVert^2 ,
@@ -10,9 +10,22 @@ translations minimise
 a weighted graph Laplacian problem that decouples over x, y, z. It is solved as a correction
 :math:`\delta` of the coarse translations :math:`t^c` (``t = t^c + \delta``, like the reference), with the global
 shift fixed per graph by :math:`\sum_{i \in \text{graph}} \delta_i = 0`: the coarse translations keep their centroid
-(the reference leaves this null space to a QR driver). Normal equations are accumulated per edge (O(|E|)); each
-graph of a batch gets a dense ``N_b x N_b`` solve, padded to the largest graph (cheap for ``N_b`` up to ~1000).
-Gradients reach ``trans``, ``weight`` (and ``rot``/``rel_trans`` unless the caller detaches them, as MDGD does).
+(the reference leaves this null space to a QR driver).
+
+**Rotations** (not in the paper; the same idea applied to rotations). With the edge weights held fixed, a few
+Gauss-Newton steps of weighted rotation averaging (Govindu's Lie-algebraic linearisation): with the residual
+``M_e = R_t R_ts R_s^T`` and the world-frame update ``R_k <- exp([x_k]) R_k``, each step solves
+
+.. math::
+    \min_x \sum_e w_e \,\lVert x_s - x_t - \omega_e \rVert^2 ,\qquad \omega_e = \log M_e ,
+
+the same weighted Laplacian with three right-hand sides (zero-mean update per graph). The weights do not change
+between steps (no robust re-weighting: the network's weights are the only robustness), so the Laplacian is
+factorised once.
+
+Normal equations are accumulated per edge (O(|E|)); each graph of a batch gets a dense ``N_b x N_b`` Cholesky
+solve, padded to the largest graph (cheap for ``N_b`` up to ~1000). Gradients reach the starting poses, ``weight``
+and the relative measurements unless the caller detaches them.
 """
 
 from __future__ import annotations
@@ -21,7 +34,62 @@ import torch
 from torch import Tensor
 from torch_geometric.utils import to_dense_batch
 
-__all__ = ["refine_translations"]
+from mdgd_pyg.geometry import so3_exp
+
+__all__ = ["refine_translations", "refine_rotations", "WeightedLaplacian"]
+
+
+class WeightedLaplacian:
+    r"""The per-graph weighted Laplacian of ``edge_index`` with edge weights ``w``, factorised once, to solve
+
+    .. math:: \min_\delta \sum_{e = (s \to t)} w_e \lVert \delta_s - \delta_t + r_e \rVert^2, \quad
+              \textstyle\sum_{i \in \text{graph}} \delta_i = 0
+
+    for any number of right-hand sides ``r (E, C)``.
+
+    Args:
+        edge_index: ``(2, E)`` ``[s, t]``. weight: ``(E,)`` non-negative. batch: ``(N,)`` graph of each node.
+        num_nodes: ``N``. ridge: ``λ·max(mean(w), 1)`` is added to the diagonal so that graphs that are not
+            connected (several gauges) still solve; it biases a connected graph's solution only by O(λ).
+    """
+
+    def __init__(self, edge_index: Tensor, weight: Tensor, batch: Tensor, num_nodes: int, ridge: float = 1e-6,
+                 dtype: torch.dtype | None = None):
+        device = edge_index.device
+        dtype = dtype or weight.dtype
+        s, t = edge_index
+        w = weight.reshape(-1).to(dtype)
+        _, mask = to_dense_batch(torch.zeros(num_nodes, 1, dtype=dtype, device=device), batch)  # (B, M)
+        B, M = mask.shape
+        counts = mask.sum(1)
+        start = torch.cumsum(counts, 0) - counts
+        local = torch.arange(num_nodes, device=device) - start[batch]
+        self.g, self.ls, self.lt = batch[t], local[s], local[t]
+        self.w, self.mask, self.shape = w, mask, (B, M)
+        # L = sum_e w_e (e_s - e_t)(e_s - e_t)^T, per graph.
+        L = w.new_zeros(B, M, M)
+        L = L.index_put((self.g, self.ls, self.ls), w, accumulate=True)
+        L = L.index_put((self.g, self.lt, self.lt), w, accumulate=True)
+        L = L.index_put((self.g, self.ls, self.lt), -w, accumulate=True)
+        L = L.index_put((self.g, self.lt, self.ls), -w, accumulate=True)
+        # Gauge: + J/n_b on each graph's block makes L positive definite on a connected graph and, since every rhs
+        # sums to 0, selects the mean-zero correction exactly. Padding rows get 1 on the diagonal (delta = 0 there).
+        maskf = mask.to(dtype)
+        L = L + maskf[:, :, None] * maskf[:, None, :] / counts.clamp_min(1).to(dtype)[:, None, None]
+        # Floored at lambda itself: with every weight near 0 a purely relative ridge vanishes and L turns singular.
+        lam = ridge * (w.mean().clamp_min(1.0) if w.numel() else w.new_ones(()))
+        eye = torch.eye(M, dtype=dtype, device=device)
+        diag = maskf * lam.detach() + (1 - maskf)
+        self.chol = torch.linalg.cholesky(L + eye * diag[:, :, None])
+
+    def solve(self, r: Tensor) -> Tensor:
+        """``(E, C)`` edge residuals -> ``(N, C)`` node corrections ``delta``."""
+        B, M = self.shape
+        w = self.w[:, None]
+        rhs = r.new_zeros(B, M, r.size(-1))
+        rhs = rhs.index_put((self.g, self.ls), -w * r, accumulate=True)
+        rhs = rhs.index_put((self.g, self.lt), w * r, accumulate=True)
+        return torch.cholesky_solve(rhs, self.chol)[self.mask]
 
 
 def refine_translations(rot: Tensor, trans: Tensor, edge_index: Tensor, rel_trans: Tensor, weight: Tensor,
@@ -32,8 +100,7 @@ def refine_translations(rot: Tensor, trans: Tensor, edge_index: Tensor, rel_tran
         rot: ``(N, 3, 3)`` scan->world rotations ``R_i``. trans: ``(N, 3)`` coarse translations ``t^c_i``.
         edge_index: ``(2, E)`` ``[s, t]``. rel_trans: ``(E, 3)`` relative translations ``t_ts`` (frame of ``t``).
         weight: ``(E,)`` non-negative edge weights ``w_e``. batch: ``(N,)`` graph of each node (one graph if None).
-        ridge: ``λ·max(mean(w), 1)`` is added to the diagonal so that graphs that are not connected (several
-            gauges) still solve; it biases a connected graph's solution only by O(λ).
+        ridge: see :class:`WeightedLaplacian`.
 
     Returns:
         ``(N, 3)`` refined translations ``t_i``; nodes without edges keep ``t^c_i``.
@@ -42,33 +109,44 @@ def refine_translations(rot: Tensor, trans: Tensor, edge_index: Tensor, rel_tran
     if batch is None:
         batch = torch.zeros(n, dtype=torch.long, device=trans.device)
     s, t = edge_index
-    w = weight.reshape(-1).to(trans.dtype)
     # Residual of each edge at the coarse solution; the correction must cancel it.
     r = trans[s] - trans[t] - (rot[t] @ rel_trans[..., None]).squeeze(-1)  # (E, 3)
-    _, mask = to_dense_batch(trans, batch)  # (B, M)
-    B, M = mask.shape
-    counts = mask.sum(1)
-    start = torch.cumsum(counts, 0) - counts
-    local = torch.arange(n, device=trans.device) - start[batch]
-    g = batch[t]
-    ls, lt = local[s], local[t]
-    # L = sum_e w_e (e_s - e_t)(e_s - e_t)^T and rhs = -sum_e w_e (e_s - e_t) r_e^T, per graph.
-    L = trans.new_zeros(B, M, M)
-    L = L.index_put((g, ls, ls), w, accumulate=True)
-    L = L.index_put((g, lt, lt), w, accumulate=True)
-    L = L.index_put((g, ls, lt), -w, accumulate=True)
-    L = L.index_put((g, lt, ls), -w, accumulate=True)
-    rhs = trans.new_zeros(B, M, 3)
-    rhs = rhs.index_put((g, ls), -w[:, None] * r, accumulate=True)
-    rhs = rhs.index_put((g, lt), w[:, None] * r, accumulate=True)
-    # Gauge: + J/n_b on each graph's block makes L positive definite on a connected graph and, since rhs sums to 0,
-    # selects the mean-zero correction exactly. Padding rows get 1 on the diagonal (delta = 0 there).
-    maskf = mask.to(trans.dtype)
-    L = L + maskf[:, :, None] * maskf[:, None, :] / counts.clamp_min(1).to(trans.dtype)[:, None, None]
-    # Floored at lambda itself: with every weight near 0 a purely relative ridge vanishes and L turns singular.
-    lam = ridge * (w.mean().clamp_min(1.0) if w.numel() else w.new_ones(()))
-    eye = torch.eye(M, dtype=trans.dtype, device=trans.device)
-    diag = maskf * lam.detach() + (1 - maskf)
-    L = L + eye * diag[:, :, None]
-    delta = torch.linalg.solve(L, rhs)  # (B, M, 3)
-    return trans + delta[mask]
+    lap = WeightedLaplacian(edge_index, weight, batch, n, ridge, dtype=trans.dtype)
+    return trans + lap.solve(r)
+
+
+def _log_residual(M: Tensor) -> Tensor:
+    """``log M`` ``(E, 3)`` of residual rotations ``(E, 3, 3)`` with a finite gradient at ``M = I`` (where
+    :func:`~mdgd_pyg.geometry.so3_log`'s norm has none); an exact half turn gives 0 (its axis is undefined)."""
+    v = 0.5 * torch.stack((M[:, 2, 1] - M[:, 1, 2], M[:, 0, 2] - M[:, 2, 0], M[:, 1, 0] - M[:, 0, 1]), -1)
+    cos = ((M[:, 0, 0] + M[:, 1, 1] + M[:, 2, 2] - 1) / 2).clamp(-1, 1)
+    sin = ((v * v).sum(-1) + 1e-24).sqrt()
+    return (torch.atan2(sin, cos) / sin)[:, None] * v
+
+
+def refine_rotations(rot: Tensor, edge_index: Tensor, rel_rot: Tensor, weight: Tensor,
+                     batch: Tensor | None = None, iters: int = 3, ridge: float = 1e-6) -> Tensor:
+    r"""Weighted rotation averaging by ``iters`` Gauss-Newton steps from ``rot`` (module docstring).
+
+    Args:
+        rot: ``(N, 3, 3)`` starting scan->world rotations. edge_index: ``(2, E)`` ``[s, t]``.
+        rel_rot: ``(E, 3, 3)`` relative rotations ``R_ts`` (``~ R_t^T R_s``). weight: ``(E,)`` non-negative.
+        batch: ``(N,)`` graph of each node (one graph if None). iters: Gauss-Newton steps. ridge: see
+        :class:`WeightedLaplacian`.
+
+    Returns:
+        ``(N, 3, 3)`` refined rotations; nodes without edges keep theirs.
+    """
+    n = rot.size(0)
+    if batch is None:
+        batch = torch.zeros(n, dtype=torch.long, device=rot.device)
+    if iters <= 0:
+        return rot
+    s, t = edge_index
+    lap = WeightedLaplacian(edge_index, weight, batch, n, ridge, dtype=rot.dtype)
+    R = rot
+    for _ in range(iters):
+        omega = _log_residual(R[t] @ rel_rot @ R[s].transpose(-1, -2))  # (E, 3)
+        x = lap.solve(-omega)  # x_s - x_t ~ omega_e
+        R = so3_exp(x) @ R
+    return R

@@ -20,6 +20,11 @@ network is fed what the reference is fed: the rows of ``R_i^T`` and ``-R_i^T t_i
 * The absolute translation head predicts ``-R_i^T t_i``; it is converted with the rotation *detached*, and the
   refinement uses detached rotations and relative translations, as in the reference (the translation loss does not
   train the rotation head; ``edge_weight`` is trained through the refinement).
+* **Rotation refinement** (``rot_refine_iters > 0``; not in the paper, the recipe's choice, docs/training.md): the
+  rotation head's output is refined by a few Gauss-Newton steps of rotation averaging weighted by the network's edge
+  weights (:func:`~mdgd_pyg.nn.refine.refine_rotations`), the rotation counterpart of the translation refinement,
+  differentiable, so the rotation loss trains ``edge_weight`` too. Translations are then converted and refined with
+  the refined rotations. ``rot_coarse`` keeps the head's rotations (the loss supervises both).
 """
 
 from __future__ import annotations
@@ -33,7 +38,7 @@ from torch import Tensor, nn
 from mdgd_pyg.errors import GraphError
 from mdgd_pyg.geometry import make_se3, rotation_6d_to_matrix
 from mdgd_pyg.nn.mlp import MLP
-from mdgd_pyg.nn.refine import refine_translations
+from mdgd_pyg.nn.refine import refine_rotations, refine_translations
 from mdgd_pyg.nn.updates import AbsoluteUpdate, RelativeUpdate
 
 __all__ = ["MotionSyncNet", "SyncRound", "SyncOutput"]
@@ -41,8 +46,10 @@ __all__ = ["MotionSyncNet", "SyncRound", "SyncOutput"]
 
 @dataclass
 class SyncRound:
-    """One round's predictions. Shapes: ``rot (N, 3, 3)``, ``trans``/``trans_coarse (N, 3)`` (scan->world, metres),
-    ``rel_rot (E, 3, 3)``, ``rel_trans (E, 3)`` (predicted ``T_ts`` per edge, metres), ``edge_weight (E,)``."""
+    """One round's predictions. Shapes: ``rot (N, 3, 3)`` (after the rotation refinement when it is on),
+    ``trans``/``trans_coarse (N, 3)`` (scan->world, metres), ``rel_rot (E, 3, 3)``, ``rel_trans (E, 3)`` (predicted
+    ``T_ts`` per edge, metres), ``edge_weight (E,)``, ``rot_coarse (N, 3, 3)`` (the rotation head's output; ``None``
+    without the refinement)."""
 
     rot: Tensor
     trans: Tensor
@@ -50,6 +57,7 @@ class SyncRound:
     rel_rot: Tensor
     rel_trans: Tensor
     edge_weight: Tensor
+    rot_coarse: Tensor | None = None
 
     @property
     def pose(self) -> Tensor:
@@ -96,7 +104,13 @@ class MotionSyncNet(nn.Module):
         conf_update (str, optional): ``"self"`` (reference) or ``"aggregate"`` for the attention's confidence output.
             (default: ``"aggregate"``)
         gauge (str, optional): ``"root"`` or ``"none"``, see the module docstring. (default: ``"root"``)
-        refine (bool, optional): apply the least-squares refinement. (default: ``True``)
+        refine (bool, optional): apply the least-squares translation refinement. (default: ``True``)
+        rot_refine_iters (int, optional): Gauss-Newton steps of the weighted rotation refinement
+            (:func:`~mdgd_pyg.nn.refine.refine_rotations`, not in the paper) applied to the rotation head's output
+            with the network's edge weights; ``0`` is the paper's network. (default: ``0``; the training recipe: 3)
+        refine_inputs (str, optional): relative poses the refinements fit: ``"predicted"`` (the relative heads'
+            outputs, as the paper's translation refinement) or ``"measured"`` (the graph's ``rel_pose``).
+            (default: ``"predicted"``; the training recipe: ``"measured"``)
 
     Shapes:
         - **input:** a :class:`~mdgd_pyg.data.PoseGraph` or a ``Batch`` of them with ``edge_index (2, E)``,
@@ -110,14 +124,18 @@ class MotionSyncNet(nn.Module):
                  hop_norm: Literal["log1p", "none"] = "log1p",
                  node_feature: Literal["target", "source"] = "target",
                  conf_update: Literal["aggregate", "self"] = "aggregate",
-                 gauge: Literal["root", "none"] = "root", refine: bool = True):
+                 gauge: Literal["root", "none"] = "root", refine: bool = True, rot_refine_iters: int = 0,
+                 refine_inputs: Literal["predicted", "measured"] = "predicted"):
         super().__init__()
         if hop_norm not in ("log1p", "none"):
             raise ValueError(f"hop_norm must be 'log1p' or 'none', got {hop_norm!r}")
         if gauge not in ("root", "none"):
             raise ValueError(f"gauge must be 'root' or 'none', got {gauge!r}")
         self.num_rounds, self.abs_num, self.rel_num = num_rounds, abs_num, rel_num
+        if refine_inputs not in ("predicted", "measured"):
+            raise ValueError(f"refine_inputs must be 'predicted' or 'measured', got {refine_inputs!r}")
         self.hop_norm, self.gauge, self.refine = hop_norm, gauge, refine
+        self.rot_refine_iters, self.refine_inputs = int(rot_refine_iters), refine_inputs
         self.edge_conf_dim, self.node_conf_dim = edge_conf_dim, node_conf_dim
         half = max(dim // 2, 1)
         self.rel_rotation_proj = MLP(9, half, dim)
@@ -225,25 +243,32 @@ class MotionSyncNet(nn.Module):
             for _ in range(self.rel_num):
                 et, ce = self.rel_translation(et, ce, edge_index, ht, c, extra=eR)
             if all_rounds or it == self.num_rounds - 1:
-                rounds.append(self._heads(hR, ht, eR, et, ce, edge_index, batch, sc_n, sc_e, anchor))
+                rounds.append(self._heads(hR, ht, eR, et, ce, edge_index, batch, sc_n, sc_e, anchor, rel))
         last = rounds[-1]
         return SyncOutput(last.rot, last.trans, last.trans_coarse, last.rel_rot, last.rel_trans, last.edge_weight,
-                          rounds=rounds)
+                          last.rot_coarse, rounds=rounds)
 
-    def _heads(self, hR, ht, eR, et, ce, edge_index, batch, sc_n, sc_e, anchor) -> SyncRound:
-        rot_w = rotation_6d_to_matrix(self.abs_rotation_head(hR))
-        rot = rot_w.transpose(-1, -2)
-        trans_w = self.abs_translation_head(ht) * sc_n
-        trans_c = -(rot.detach() @ trans_w[..., None]).squeeze(-1)
+    def _heads(self, hR, ht, eR, et, ce, edge_index, batch, sc_n, sc_e, anchor, rel) -> SyncRound:
+        rot_c = rotation_6d_to_matrix(self.abs_rotation_head(hR)).transpose(-1, -2)
         rel_rot = rotation_6d_to_matrix(self.rel_rotation_head(eR))
         rel_trans = self.rel_translation_head(et) * sc_e
         weight = torch.sigmoid(self.weight_head(ce)).squeeze(-1)
+        rot = rot_c
+        if self.rot_refine_iters > 0:
+            R_in = rel[:, :3, :3] if self.refine_inputs == "measured" else rel_rot
+            rot = refine_rotations(rot_c, edge_index, R_in, weight, batch, iters=self.rot_refine_iters)
+        trans_w = self.abs_translation_head(ht) * sc_n
+        trans_c = -(rot.detach() @ trans_w[..., None]).squeeze(-1)
         trans = trans_c
         if self.refine:
-            trans = refine_translations(rot.detach(), trans_c, edge_index, rel_trans.detach(), weight, batch)
+            t_in = rel[:, :3, 3] if self.refine_inputs == "measured" else rel_trans.detach()
+            trans = refine_translations(rot.detach(), trans_c, edge_index, t_in, weight, batch)
         if anchor is not None:
             Rb, tb = anchor[batch, :3, :3], anchor[batch, :3, 3]
             rot = Rb @ rot
+            rot_c = Rb @ rot_c
             trans = (Rb @ trans[..., None]).squeeze(-1) + tb
             trans_c = (Rb @ trans_c[..., None]).squeeze(-1) + tb
-        return SyncRound(rot, trans, trans_c, rel_rot, rel_trans, weight)
+        if self.rot_refine_iters <= 0:
+            rot_c = None
+        return SyncRound(rot, trans, trans_c, rel_rot, rel_trans, weight, rot_c)

@@ -16,6 +16,9 @@ network is many small ops, and on a small shared CPU more intra-op threads made 
 afterwards. The default model is the shipped one (:func:`mdgd_pyg.weights.load_sync_net`), loaded once per process
 (:func:`set_default_sync_model` swaps it).
 
+``rot_refine_iters`` overrides the network's weighted rotation refinement for one call (``0``: the paper's rotation
+head; the ``w/o rotation refinement`` ablation).
+
 ``polish=K`` (not in the paper, off by default) runs ``K`` rounds of Geman-McClure IRLS rotation averaging started at
 the network's rotations, with the network's edge weights as priors, then weighted LS translations: the network
 decides which edges to trust, the classical solver supplies the last degree of precision.
@@ -116,21 +119,24 @@ def component_graph(prob: SyncProblem, drop_conf: Sequence[str] = ()) -> PoseGra
     return g
 
 
-def _run(model: torch.nn.Module, g: PoseGraph, refine: bool | None, threads: int) -> np.ndarray:
-    was_training, old_refine = model.training, getattr(model, "refine", None)
-    old_threads = torch.get_num_threads()
+def _run(model: torch.nn.Module, g: PoseGraph, overrides: dict, threads: int) -> tuple[np.ndarray, np.ndarray]:
+    """Poses ``(n, 4, 4)`` and edge weights ``(E,)`` of ``model`` on ``g`` in eval mode, with the model attributes in
+    ``overrides`` (e.g. ``refine``, ``rot_refine_iters``; ``None`` values ignored) set for this call only."""
+    was_training, old_threads = model.training, torch.get_num_threads()
+    overrides = {k: v for k, v in overrides.items() if v is not None and hasattr(model, k)}
+    saved = {k: getattr(model, k) for k in overrides}
     torch.set_num_threads(threads)
     try:
         model.eval()
-        if refine is not None and old_refine is not None:
-            model.refine = bool(refine)
+        for k, v in overrides.items():
+            setattr(model, k, type(saved[k])(v))
         with torch.no_grad():
             out = model(g)
     finally:
         torch.set_num_threads(old_threads)
         model.train(was_training)
-        if old_refine is not None:
-            model.refine = old_refine
+        for k, v in saved.items():
+            setattr(model, k, v)
     R = project_to_so3(out.rot.double())  # float32 6D rotations: re-orthonormalise in float64
     return np.asarray(make_se3(R, out.trans.double())), out.edge_weight.double().numpy()
 
@@ -163,22 +169,25 @@ def _polish(prob: SyncProblem, P: np.ndarray, w_net: np.ndarray, iters: int, sig
 
 @register_method("mdgd")
 def _mdgd(prob: SyncProblem, model: torch.nn.Module | None = None, refine: bool | None = None,
-          drop_conf: Sequence[str] = (), threads: int = 1, polish: int = 0) -> SyncOutput:
+          drop_conf: Sequence[str] = (), threads: int = 1, polish: int = 0,
+          rot_refine_iters: int | None = None) -> SyncOutput:
     """MotionSyncNet on one component. ``model``: a MotionSyncNet (default: the shipped one). ``refine``: override
-    the model's least-squares translation refinement (``False``: the coarse translation head). ``drop_conf``:
+    the model's least-squares translation refinement (``False``: the coarse translation head).
+    ``rot_refine_iters``: override the model's rotation-refinement steps (``0``: the rotation head). ``drop_conf``:
     ``edge_conf`` columns to zero (``"icr"``, ``"ipr"``, ``"overlap"``). ``threads``: torch threads while it runs.
     ``polish``: IRLS rounds of a classical polish from the network's poses and edge weights (0 = off, the paper's
     method; see :func:`_polish`). The returned ``weight`` is the network's edge weight ``(E,)``."""
     net = default_sync_model() if model is None else model
     g = component_graph(prob, drop_conf)
-    P, w = _run(net, g, refine, threads)
+    P, w = _run(net, g, {"refine": refine, "rot_refine_iters": rot_refine_iters}, threads)
     if polish > 0:
         P = _polish(prob, P, w, int(polish))
     return SyncOutput(P, weight=w, info={"scale": float(g.scale), "root": int(g.root)})
 
 
 def learned_synchronize(graph, model: torch.nn.Module | None = None, *, refine: bool | None = None,
-                        drop_conf: Sequence[str] = (), threads: int = 1, polish: int = 0) -> Tensor:
+                        drop_conf: Sequence[str] = (), threads: int = 1, polish: int = 0,
+                        rot_refine_iters: int | None = None) -> Tensor:
     """Scan->world poses ``(N, 4, 4)`` float64 of ``graph`` by the learned synchroniser (method ``"mdgd"``).
 
     Each connected component is solved separately and gauged like the classical methods (``graph.root`` or the
@@ -190,4 +199,4 @@ def learned_synchronize(graph, model: torch.nn.Module | None = None, *, refine: 
         FormatError: ``model`` is ``None`` and no shipped weights exist.
     """
     return synchronize_components(graph, "mdgd", model=model, refine=refine, drop_conf=tuple(drop_conf),
-                                  threads=threads, polish=polish).poses
+                                  threads=threads, polish=polish, rot_refine_iters=rot_refine_iters).poses

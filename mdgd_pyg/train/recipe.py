@@ -62,6 +62,8 @@ class Recipe:
     trans_range: float = 0.5
     subsample: float = 0.5
     init_noise_deg: float = 0.0  # perturb the spanning-tree init in training so that copying it is not optimal
+    # MotionSyncNet options (docs/training.md): the weighted rotation refinement on the measured relative poses.
+    sync_net: dict = field(default_factory=lambda: {"rot_refine_iters": 3, "refine_inputs": "measured"})
     val_graphs_per_scene: int = 3
     workers: int = 2
     seed: int = 0
@@ -274,11 +276,12 @@ def run_sync_stage(r: Recipe, overlap_model, train: Sequence[SceneCache], val: S
     val_scores = [predict_overlap(c.stats(), overlap_model) for c in val]
     val_graphs = _val_graphs(val, val_scores, r, r.val_graphs_per_scene)
     torch.manual_seed(r.sync.seed)
-    model = MotionSyncNet()
+    model = MotionSyncNet(**r.sync_net)
+    model.init_kwargs = dict(r.sync_net)  # the periodic checkpoints rebuild the same network
     meta = {"recipe": r.name, "edge_conf": ["overlap", "icr", "ipr"], "node_conf": ["cum_weight", "hops"]}
     hist = train_sync(model, ds, r.sync, val_graphs=[gr for gr, _ in val_graphs], progress=progress,
                       checkpoint=out_dir / "sync.last.pt", checkpoint_meta=meta)
-    save_checkpoint(out_dir / "sync.pt", model, meta, kwargs={})
+    save_checkpoint(out_dir / "sync.pt", model, meta, kwargs=dict(r.sync_net))
     last = out_dir / "sync.last.pt"
     if last.exists():
         last.unlink()

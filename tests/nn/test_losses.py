@@ -54,6 +54,22 @@ def test_rotation_error_from_the_relative_head(pose_graph_factory):
     torch.testing.assert_close(loss.rotation, expected)
 
 
+def test_coarse_rotation_term_when_the_refinement_is_on(pose_graph_factory):
+    g = pose_graph_factory(7, 3)
+    r = perfect_round(g)
+    off = r.rot.clone()
+    off[0] = -off[0]  # a wrong head rotation for node 0, refined rotations exact
+    with_coarse = SyncRound(r.rot, r.trans, r.trans_coarse, r.rel_rot, r.rel_trans, r.edge_weight, rot_coarse=off)
+    pairs = loss_pairs(g)
+    i, j = pairs
+    gt = g.gt_pose[:, :3, :3].to(off.dtype)
+    want = 0.5 * (off[i].transpose(-1, -2) @ off[j] - gt[i].transpose(-1, -2) @ gt[j]).abs().mean()
+    loss = motion_loss(as_output([with_coarse]), g, coarse_weight=0.5, pairs=pairs)
+    assert want > 0.01
+    torch.testing.assert_close(loss.rotation, want)
+    assert motion_loss(as_output([r]), g).rotation.item() < 1e-6
+
+
 def test_pairs_small_and_large_graphs(pose_graph_factory):
     small, large = pose_graph_factory(5, 2), pose_graph_factory(30, 3, seed=1)
     p = loss_pairs(small)

@@ -1,7 +1,9 @@
+import math
+
 import torch
 
-from mdgd_pyg.geometry import random_rotation
-from mdgd_pyg.nn import refine_translations
+from mdgd_pyg.geometry import geodesic_angle, project_to_so3, random_rotation, so3_exp
+from mdgd_pyg.nn import refine_rotations, refine_translations
 
 
 def problem(n=7, seed=0, dtype=torch.float64):
@@ -79,3 +81,58 @@ def test_gradients_reach_weights_and_coarse_translations():
     coarse = (t + 0.2).requires_grad_()
     w = w.requires_grad_()
     assert torch.autograd.gradcheck(lambda c, ww: refine_translations(R, c, ei, rel, ww), (coarse, w))
+
+
+# ----------------------------------------------------------------------------------------------- rotations
+def rotation_problem(n=7, seed=0, dtype=torch.float64, start_deg=15.0):
+    R, _, ei, _, w, g = problem(n, seed, dtype)
+    rel = R[ei[1]].transpose(-1, -2) @ R[ei[0]]  # exact R_ts = R_t^T R_s
+    start = so3_exp(math.radians(start_deg) / math.sqrt(3) * torch.randn(n, 3, generator=g, dtype=dtype)) @ R
+    return R, start, ei, rel, w, g
+
+
+def aligned_error_deg(R, R_ref):
+    """Max angle after removing the global rotation (the refinement's gauge is the mean update, not a node)."""
+    G = project_to_so3((R_ref @ R.transpose(-1, -2)).sum(0))
+    return torch.rad2deg(geodesic_angle(G @ R, R_ref)).max()
+
+
+def test_rotation_refinement_converges_from_a_perturbed_start():
+    R, start, ei, rel, w, _ = rotation_problem()
+    assert aligned_error_deg(start, R) > 5
+    errs = [aligned_error_deg(refine_rotations(start, ei, rel, w, iters=k), R) for k in (1, 3, 6)]
+    assert errs[0] < 3 and errs[1] < 1e-3 and errs[2] < 1e-8  # Gauss-Newton: quadratic convergence
+    assert torch.equal(refine_rotations(start, ei, rel, w, iters=0), start)
+
+
+def test_rotation_refinement_weights_decide_an_outlier():
+    R, start, ei, rel, w, _ = rotation_problem(n=8, seed=3)
+    bad = rel.clone()
+    bad[0] = so3_exp(torch.tensor([0.0, 2.0, 0.0], dtype=bad.dtype)) @ bad[0]  # a 115 deg outlier
+    w_down = w.clone()
+    w_down[0] = 1e-9
+    assert aligned_error_deg(refine_rotations(start, ei, bad, w_down, iters=6), R) < 1e-4
+    assert aligned_error_deg(refine_rotations(start, ei, bad, torch.ones_like(w), iters=6), R) > 1.0
+
+
+def test_rotation_refinement_is_equivariant_and_batches():
+    parts = [rotation_problem(n, seed=n) for n in (5, 9)]
+    singles = [refine_rotations(p[1], p[2], p[3], p[4]) for p in parts]
+    G = random_rotation(1, dtype=torch.float64)[0]
+    torch.testing.assert_close(refine_rotations(G @ parts[0][1], *parts[0][2:5]), G @ singles[0], atol=1e-9, rtol=0)
+    out = refine_rotations(torch.cat([p[1] for p in parts]), torch.cat((parts[0][2], parts[1][2] + 5), 1),
+                           torch.cat([p[3] for p in parts]), torch.cat([p[4] for p in parts]),
+                           torch.tensor([0] * 5 + [1] * 9))
+    torch.testing.assert_close(out, torch.cat(singles), atol=1e-9, rtol=0)
+
+
+def test_rotation_refinement_gradients_finite_at_a_consistent_start():
+    R, _, ei, rel, w, _ = rotation_problem(n=5)
+    w = w.requires_grad_()
+    start = R.clone().requires_grad_()  # every residual is exactly the identity
+    refine_rotations(start, ei, rel, w).sum().backward()
+    assert torch.isfinite(w.grad).all() and torch.isfinite(start.grad).all()
+    R, start, ei, rel, w, g = rotation_problem(n=5)
+    rel = so3_exp(0.05 * torch.randn(rel.shape[0], 3, generator=g, dtype=rel.dtype)) @ rel
+    w = w.requires_grad_()
+    assert torch.autograd.gradcheck(lambda ww: refine_rotations(start, ei, rel, ww), (w,))

@@ -16,6 +16,10 @@ def small_net(**kw):
     return MotionSyncNet(**args)
 
 
+# The paper's network, and with the weighted rotation refinement on the measured relative poses (the recipe's).
+VARIANTS = [{}, {"rot_refine_iters": 2, "refine_inputs": "measured"}]
+
+
 def test_default_size_matches_reference():
     # MAIT has ~1.045 M parameters; the aggregate confidence projection adds 2 x (128 x 64 + 64).
     assert sum(p.numel() for p in MotionSyncNet(conf_update="self").parameters()) == 1_045_111
@@ -49,9 +53,10 @@ def relabel(g: PoseGraph, perm: torch.Tensor) -> PoseGraph:
         root=inv[g.root]), eperm
 
 
-def test_relabelling_nodes_permutes_output(pose_graph_factory):
+@pytest.mark.parametrize("kw", VARIANTS)
+def test_relabelling_nodes_permutes_output(pose_graph_factory, kw):
     g = pose_graph_factory(8, 3, seed=1)
-    net = small_net().eval()
+    net = small_net(**kw).eval()
     perm = torch.randperm(8, generator=torch.Generator().manual_seed(2))
     gp, eperm = relabel(g, perm)
     with torch.no_grad():
@@ -62,9 +67,10 @@ def test_relabelling_nodes_permutes_output(pose_graph_factory):
     torch.testing.assert_close(b.rel_trans, a.rel_trans[eperm], atol=1e-5, rtol=1e-4)
 
 
-def test_batch_equals_graphs_one_by_one(pose_graph_factory):
+@pytest.mark.parametrize("kw", VARIANTS)
+def test_batch_equals_graphs_one_by_one(pose_graph_factory, kw):
     graphs = [pose_graph_factory(n, 3, seed=n, extent=e) for n, e in ((6, 1.0), (10, 3.0), (7, 8.0))]
-    net = small_net().eval()
+    net = small_net(**kw).eval()
     with torch.no_grad():
         out = net(Batch.from_data_list(graphs))
         singles = [net(g) for g in graphs]
@@ -73,19 +79,21 @@ def test_batch_equals_graphs_one_by_one(pose_graph_factory):
                                    atol=1e-4, rtol=1e-4)
 
 
-def test_global_gauge_change_moves_the_output(pose_graph_factory):
+@pytest.mark.parametrize("kw", VARIANTS)
+def test_global_gauge_change_moves_the_output(pose_graph_factory, kw):
     g = pose_graph_factory(8, 3, seed=4)
     G = make_se3(random_rotation(1, dtype=torch.float32)[0], torch.tensor([1.0, -2.0, 0.5]))
     g2 = g.clone()
     g2.init_pose = G @ g.init_pose
-    net = small_net().eval()
+    net = small_net(**kw).eval()
     with torch.no_grad():
         a, b = net(g), net(g2)
     torch.testing.assert_close(b.pose, G @ a.pose, atol=1e-4, rtol=1e-4)
     torch.testing.assert_close(b.rel_rot, a.rel_rot)
 
 
-def test_translations_are_scale_normalised(pose_graph_factory):
+@pytest.mark.parametrize("kw", VARIANTS)
+def test_translations_are_scale_normalised(pose_graph_factory, kw):
     g = pose_graph_factory(8, 3, seed=5)
     g2 = g.clone()
     g2.rel_pose = g.rel_pose.clone()
@@ -93,7 +101,7 @@ def test_translations_are_scale_normalised(pose_graph_factory):
     g2.init_pose = g.init_pose.clone()
     g2.init_pose[:, :3, 3] *= 10
     g2.scale = g.scale * 10
-    net = small_net().eval()
+    net = small_net(**kw).eval()
     with torch.no_grad():
         a, b = net(g), net(g2)
     torch.testing.assert_close(b.rot, a.rot, atol=1e-5, rtol=1e-4)
@@ -101,10 +109,10 @@ def test_translations_are_scale_normalised(pose_graph_factory):
     torch.testing.assert_close(b.rel_trans, 10 * a.rel_trans, atol=1e-4, rtol=1e-4)
 
 
-@pytest.mark.parametrize("conf_update", ["aggregate", "self"])
-def test_gradients_reach_every_parameter(pose_graph_factory, conf_update):
+@pytest.mark.parametrize("conf_update,kw", [("aggregate", {}), ("self", {}), ("aggregate", VARIANTS[1])])
+def test_gradients_reach_every_parameter(pose_graph_factory, conf_update, kw):
     g = pose_graph_factory(7, 3, seed=6)
-    net = small_net(conf_update=conf_update).train()
+    net = small_net(conf_update=conf_update, **kw).train()
     motion_loss(net(g), g).total.backward()
     for name, p in net.named_parameters():
         assert p.grad is not None and p.grad.abs().sum() > 0, name
@@ -152,3 +160,26 @@ def test_runs_on_the_spanning_tree_initialiser(pose_graph_factory):
         out_none = small_net(gauge="none").eval()(g)  # root pose is I: the gauge fix is a no-op
     assert torch.isfinite(out.pose).all()
     torch.testing.assert_close(out.pose, out_none.pose, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("inputs", ["measured", "predicted"])
+def test_rotation_refinement_is_wired_to_its_inputs(pose_graph_factory, inputs):
+    """The returned rotations are refine_rotations of the head's output with the network's edge weights, on the
+    measured or the predicted relative rotations; the paper's network returns the head's rotations."""
+    from mdgd_pyg.nn import refine_rotations, refine_translations
+
+    g = pose_graph_factory(8, 3, seed=9)  # init_pose[0] = I: the root gauge is the identity
+    with torch.no_grad():
+        out = small_net(rot_refine_iters=3, refine_inputs=inputs).eval()(g)
+        plain = small_net().eval()(g)
+    rel = g.rel_pose.float()
+    R_in = rel[:, :3, :3] if inputs == "measured" else out.rel_rot
+    want = refine_rotations(out.rot_coarse, g.edge_index, R_in, out.edge_weight, iters=3)
+    torch.testing.assert_close(out.rot, want, atol=1e-5, rtol=0)
+    assert (out.rot - out.rot_coarse).abs().max() > 1e-3
+    t_in = rel[:, :3, 3] if inputs == "measured" else out.rel_trans
+    torch.testing.assert_close(out.trans, refine_translations(out.rot, out.trans_coarse, g.edge_index, t_in,
+                                                              out.edge_weight), atol=1e-4, rtol=1e-4)
+    assert plain.rot_coarse is None
+    with pytest.raises(ValueError, match="refine_inputs"):
+        MotionSyncNet(refine_inputs="gt")
