@@ -79,11 +79,12 @@ class Models:
     """The OverlapNet and MotionSyncNet under test (``--weights``; default the shipped ones)."""
 
     def __init__(self, directory: Path | None):
-        from mdgd_pyg.weights import WEIGHTS_DIR, load_pretrained
+        from mdgd_pyg.weights import WEIGHTS_DIR, load_pretrained, set_default_overlap_net
 
         self.dir = Path(directory) if directory is not None else WEIGHTS_DIR
         self.overlap, self.sync = load_pretrained(self.dir)
         set_default_sync_model(self.sync)  # what register_scans(sync="mdgd") uses
+        set_default_overlap_net(self.overlap)  # and its edge_conf overlap estimate
         self.sha = {p: hashlib.sha256((self.dir / p).read_bytes()).hexdigest()[:12] for p in ("overlap.pt", "sync.pt")}
         prov = self.dir / "provenance.json"
         self.provenance = json.loads(prov.read_text()) if prov.exists() else {}
@@ -283,7 +284,8 @@ def _tree_polish(prob, **opts):
 
 CONTROLS = ("tree+polish",)
 
-REAL_CONFIGS = {"ours: learned overlap + mdgd": ("learned", "mdgd"),
+REAL_CONFIGS = {"ours (default): count overlap + mdgd": ("count", "mdgd"),
+                "learned overlap + mdgd": ("learned", "mdgd"),
                 "learned overlap + hr-irls": ("learned", "hr-irls"),
                 "count overlap + hr-irls": ("count", "hr-irls")}
 
@@ -364,7 +366,7 @@ def run_overlap(models: Models, runs: RealRuns | None, caches) -> dict:
     sets = []
     if runs is not None:
         for ds in runs.datasets:
-            _, _, res, stats = runs.get(ds, "ours: learned overlap + mdgd")
+            _, _, res, stats = runs.get(ds, "learned overlap + mdgd")
             if ds == "kitchen":
                 gt = runs.data(ds).gt_overlap
             else:  # GT poses on the pipeline's down-sampled scans, neighbours within 3 voxels

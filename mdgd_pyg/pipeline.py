@@ -20,8 +20,9 @@ Stages, in order (each timed in ``RegistrationResult.times``, each with a progre
    graph leaves the scans in several groups, the best-scoring pairs between groups are tried too (``bridge``,
    at most ``k_eff`` per group and round).
 7. **init**: maximum spanning tree over the used pairs (priority ``o * ICR``), one tree per component.
-8. **sync**: motion synchronisation of each component (``sync="hr-irls"`` or any method of
-   :func:`mdgd_pyg.sync.synchronize`); edge prior weight ``o * inliers / 100`` (SGHR's).
+8. **sync**: motion synchronisation of each component: ``sync="mdgd"`` (default: the shipped learned synchroniser,
+   ``edge_conf = [OverlapNet estimate, ICR, IPR]``) or any method of :func:`mdgd_pyg.sync.synchronize` such as
+   ``"hr-irls"`` (edge prior weight ``o * inliers / 100``, SGHR's).
 9. **refine**: each used pair is re-aligned by ICP started at the synchronised relative pose with a finer
    correspondence distance, then the graph is synchronised again (``refine`` rounds; 0 = off).
 
@@ -270,6 +271,16 @@ def _overlap_scores(overlap: str | Callable, stats: dict[str, np.ndarray], feats
     raise ValueError(f"overlap must be 'count', 'learned' or a callable, got {overlap!r}")
 
 
+# Synchronisers whose edge_conf overlap column must be an overlap estimate (the OverlapNet's), not a ranking.
+NEEDS_OVERLAP_ESTIMATE = ("mdgd",)
+
+
+def _symmetric(score: np.ndarray) -> np.ndarray:
+    score = 0.5 * (score + score.T)
+    np.fill_diagonal(score, 0.0)
+    return score
+
+
 def _k_eff(k: int, n: int) -> int:
     # MDGD's rule k_eff = int(min(k, N / 2)), but at least 1 so two scans still make a graph.
     return max(1, int(min(k, n / 2)))
@@ -382,7 +393,7 @@ def register_scans(
     max_keypoints: int = 5000,
     k: int = 10,
     graph: str = "sparse",
-    sync: str = "hr-irls",
+    sync: str = "mdgd",
     overlap: str | Callable = "count",
     seed: int = 0,
     progress: bool = True,
@@ -405,7 +416,9 @@ def register_scans(
         max_keypoints: keypoints per scan for matching.
         k: top-k partners per scan for ``graph="sparse"`` (k_eff = min(k, N // 2)).
         graph: ``"sparse"`` | ``"full"`` | ``"pruned"``.
-        sync: synchronisation method name for :func:`mdgd_pyg.sync.synchronize`.
+        sync: synchronisation method name for :func:`mdgd_pyg.sync.synchronize`: ``"mdgd"`` (the shipped learned
+            synchroniser; its ``edge_conf`` overlap is then the OverlapNet's estimate whatever ``overlap`` ranks
+            the pairs) or a classical one such as ``"hr-irls"``.
         overlap: ``"count"`` (training-free stand-in), ``"learned"``, or a callable
             ``(stats: dict of (N, N) arrays, features) -> (N, N)`` score.
         seed: keypoint sampling / RANSAC seed.
@@ -516,9 +529,11 @@ def register_scans(
     t0 = time.perf_counter()
     stats = {"n_matches": n_matches, "consistency": consistency, "match_stats": match_stats,
              "n_keypoints": np.array([len(f) for f in feats]), "ecdf_thresholds": thresholds}
-    score = _overlap_scores(overlap, stats, feats)
-    score = 0.5 * (score + score.T)
-    np.fill_diagonal(score, 0.0)
+    score = _symmetric(_overlap_scores(overlap, stats, feats))
+    # The learned synchroniser reads an overlap *estimate* in edge_conf (it was trained on the OverlapNet's); a
+    # ranking such as "count" still chooses the pairs.
+    conf_score = score if (overlap == "learned" or sync not in NEEDS_OVERLAP_ESTIMATE) else \
+        _symmetric(_overlap_scores("learned", stats, feats))
     times["overlap"] = time.perf_counter() - t0
 
     # 5. graph: which pairs to register ----------------------------------------------------------------------
@@ -574,7 +589,7 @@ def register_scans(
             f"none of the {n_tried} registered pairs succeeded: the scans do not overlap, or the voxel size "
             f"({voxel_size:g}) does not suit them; try --voxel-size or --graph full"
         )
-    pg = _build_graph(n, used, records, score, voxel_size, graph, k)
+    pg = _build_graph(n, used, records, score, voxel_size, graph, k, conf_score)
     init = spanning_tree_init(pg)
     pg = attach_tree_init(pg, init)
     times["init"] = time.perf_counter() - t0
@@ -598,7 +613,7 @@ def register_scans(
                 break
             for (i, j), T in refined.items():
                 records[(i, j)].T_ij = T
-            pg = _build_graph(n, used, records, score, voxel_size, graph, k)
+            pg = _build_graph(n, used, records, score, voxel_size, graph, k, conf_score)
             pg = attach_tree_init(pg, spanning_tree_init(pg))
             poses = np.asarray(synchronize(pg, sync), dtype=np.float64).reshape(n, 4, 4)
         times["refine"] = time.perf_counter() - t0
@@ -623,12 +638,13 @@ def register_scans(
 
 
 def _build_graph(n: int, used: list[tuple[int, int]], records: dict, score: np.ndarray, voxel_size: float,
-                 mode: str, k: int):
+                 mode: str, k: int, conf_score: np.ndarray | None = None):
     """The :class:`PoseGraph` of the registered pairs ``used`` (``(i, j)`` carries ``T_ij``: edge ``j -> i``).
 
     ``sparse``: the directed top-k edges whose pair registered (``u`` choosing ``v`` is the edge ``v -> u``, both
     directions when both chose each other, as MDGD); ``full`` / ``pruned``: both directions of every used pair.
-    ``edge_conf = [overlap, ICR, IPR]``; ``edge_weight = overlap * inliers / 100`` (SGHR's prior weight);
+    ``edge_conf = [overlap, ICR, IPR]`` with the overlap from ``conf_score`` (default ``score``);
+    ``edge_weight = score * inliers / 100`` (SGHR's prior weight);
     ``scale``: :func:`~mdgd_pyg.graph.construction.translation_scale` (median measured translation, >= 10 voxels).
     """
     from mdgd_pyg.data.pose_graph import PoseGraph
@@ -649,7 +665,7 @@ def _build_graph(n: int, used: list[tuple[int, int]], records: dict, score: np.n
         rec = records[(min(s, t), max(s, t))]
         T = rec.T_ij  # maps j = max into i = min: the edge max -> min
         rel.append(T if s > t else se3_inverse(T))
-        conf.append([score[s, t], rec.icr, rec.ipr])
+        conf.append([(score if conf_score is None else conf_score)[s, t], rec.icr, rec.ipr])
         weight.append(max(score[s, t], 1e-3) * max(rec.n_inliers, 1) / 100.0)
     rel = np.stack(rel)
     ei = np.array(edges, dtype=np.int64).T.reshape(2, -1)

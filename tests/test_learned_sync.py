@@ -177,17 +177,34 @@ def test_errors(net):
 
 
 @pytest.mark.skipif(not WEIGHTS.exists(), reason="no shipped weights (mdgd_pyg/weights/sync.pt); train them first")
+def shipped_errors(P: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    E = se3_inverse(rel_of(gt)) @ rel_of(P)
+    return torch.rad2deg(torch.arccos(((E[..., 0, 0] + E[..., 1, 1] + E[..., 2, 2] - 1) / 2).clamp(-1, 1)))
+
+
 def test_shipped_weights_noise_free_graph():
-    """The shipped network is not exact, but on a clean, confident graph it stays close to the exact answer."""
+    """On a clean, confident graph the shipped network's weighted refinements make it exact (the rotation head
+    alone is about a degree off)."""
     pg = scene_graph(n=10, k=4, seed=10)
     pg.edge_conf[:] = torch.tensor([0.6, 0.8, 0.3], dtype=torch.float64)
     pg.scale = torch.tensor([derive_scale(pg.rel_pose)], dtype=torch.float64)
     P = learned_synchronize(pg)
     check_rotations(P)
-    gt = pg.gt_pose
-    E = se3_inverse(rel_of(gt)) @ rel_of(P)
-    ang = torch.rad2deg(torch.arccos(((E[..., 0, 0] + E[..., 1, 1] + E[..., 2, 2] - 1) / 2).clamp(-1, 1)))
-    assert float(np.median(ang.numpy())) < 5.0
+    assert shipped_errors(P, pg.gt_pose).max() < 0.01
+    assert shipped_errors(learned_synchronize(pg, rot_refine_iters=0), pg.gt_pose).median() > 0.1
+
+
+def test_shipped_weights_ignore_a_flagged_outlier_edge():
+    """One edge 86 deg / 1 m off, with the low ICR and high IPR the front end gives such pairs: the shipped
+    network's weights leave it out and the others stay exact."""
+    pg = scene_graph(n=10, k=4, seed=10, tree=False)
+    pg.edge_conf[:] = torch.tensor([0.6, 0.8, 0.3], dtype=torch.float64)
+    bad = make_se3(so3_exp(torch.tensor([0.0, 1.5, 0.0], dtype=torch.float64)), torch.tensor([1.0, 0, 0]).double())
+    pg.rel_pose[3] = bad @ pg.rel_pose[3]
+    pg.edge_conf[3] = torch.tensor([0.2, 0.02, 0.8], dtype=torch.float64)
+    pg.scale = torch.tensor([derive_scale(pg.rel_pose)], dtype=torch.float64)
+    pg = attach_tree_init(pg, spanning_tree_init(pg))
+    assert shipped_errors(learned_synchronize(pg), pg.gt_pose).max() < 0.01
 
 
 def test_polish_recovers_a_noise_free_graph_from_perturbed_poses():

@@ -148,6 +148,34 @@ def test_overlap_score_is_replaceable(boxes):
     assert seen["match_stats"].shape == (3, 3, 8) and seen["n_matches"][0, 1] == r.pair(0, 1).n_matches
 
 
+def test_learned_sync_reads_the_overlap_estimate_and_classical_the_ranking(boxes):
+    """With sync="mdgd" the edge_conf overlap column is the OverlapNet's estimate (the network's training input)
+    while the ranking still picks the pairs; a classical method keeps the ranking in edge_conf."""
+    from mdgd_pyg.weights import predict_overlap
+
+    scans, _ = boxes
+    seen = {}
+
+    def ranking(stats, feats):
+        seen.update(stats)
+        o = np.full((3, 3), 0.1)
+        o[0, 2] = o[2, 0] = 0.9
+        return o
+
+    est = None
+    for sync in ("mdgd", "hr-irls"):
+        r = register_scans(scans, overlap=ranking, sync=sync, k=1, icp=False, refine=0, **fast())
+        s, t = r.graph.edge_index
+        col = r.graph.edge_conf[:, 0].numpy()
+        assert r.pair(0, 2).chosen and r.overlap[0, 2] == pytest.approx(0.9)
+        if sync == "mdgd":
+            est = predict_overlap(seen)
+            np.testing.assert_allclose(col, est[s.numpy(), t.numpy()], rtol=1e-6)
+            assert not np.allclose(col, 0.9)
+        else:
+            np.testing.assert_allclose(col, r.overlap[s.numpy(), t.numpy()])
+
+
 def test_full_graph_registers_every_pair(boxes):
     scans, gt = boxes
     r = register_scans(scans, graph="full", icp=False, **fast())

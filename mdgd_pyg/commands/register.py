@@ -35,7 +35,9 @@ def add_common_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--voxel-size", type=float, default=None, help="voxel size in scan units (default: from the data)")
     p.add_argument("--k", type=int, default=10, help="partners per scan in the sparse graph (default %(default)s)")
     p.add_argument("--graph", choices=GRAPH_MODES, default="sparse", help="which pairs to register (default sparse)")
-    p.add_argument("--sync", default="hr-irls", help="synchronisation method (default hr-irls)")
+    p.add_argument("--sync", default="mdgd",
+                   help="synchronisation method: mdgd (the learned one, default), hr-irls, rotavg, l1-irls, hara, "
+                        "eig-se3, spectral, gtsam")
     p.add_argument("--overlap", choices=("count", "learned"), default="count",
                    help="overlap score used to choose pairs (default count: training-free)")
     p.add_argument("--max-keypoints", type=int, default=5000, help="keypoints per scan (default %(default)s)")

@@ -24,7 +24,7 @@ between steps (no robust re-weighting: the network's weights are the only robust
 factorised once.
 
 Normal equations are accumulated per edge (O(|E|)); each graph of a batch gets a dense ``N_b x N_b`` Cholesky
-solve, padded to the largest graph (cheap for ``N_b`` up to ~1000). Gradients reach the starting poses, ``weight``
+solve in float64, padded to the largest graph (cheap for ``N_b`` up to ~1000). Gradients reach the starting poses, ``weight``
 and the relative measurements unless the caller detaches them.
 """
 
@@ -47,24 +47,29 @@ class WeightedLaplacian:
 
     for any number of right-hand sides ``r (E, C)``.
 
+    The solution does not change when a graph's weights are scaled, so they are divided by the graph's largest
+    weight, and the system is built and solved in float64 whatever the input dtype: the network puts some needed
+    edges at 1e-6 of its largest weight, which a float32 solve (or a ridge of that size) would ignore.
+
     Args:
         edge_index: ``(2, E)`` ``[s, t]``. weight: ``(E,)`` non-negative. batch: ``(N,)`` graph of each node.
-        num_nodes: ``N``. ridge: ``λ·max(mean(w), 1)`` is added to the diagonal so that graphs that are not
-            connected (several gauges) still solve; it biases a connected graph's solution only by O(λ).
+        num_nodes: ``N``. ridge: added to the diagonal (on the max-normalised weights) so that graphs that are not
+            connected (several gauges) still solve; it moves a connected graph's solution by O(ridge / w_min).
     """
 
-    def __init__(self, edge_index: Tensor, weight: Tensor, batch: Tensor, num_nodes: int, ridge: float = 1e-6,
-                 dtype: torch.dtype | None = None):
+    def __init__(self, edge_index: Tensor, weight: Tensor, batch: Tensor, num_nodes: int, ridge: float = 1e-10):
         device = edge_index.device
-        dtype = dtype or weight.dtype
+        dtype = torch.float64
         s, t = edge_index
-        w = weight.reshape(-1).to(dtype)
         _, mask = to_dense_batch(torch.zeros(num_nodes, 1, dtype=dtype, device=device), batch)  # (B, M)
         B, M = mask.shape
         counts = mask.sum(1)
         start = torch.cumsum(counts, 0) - counts
         local = torch.arange(num_nodes, device=device) - start[batch]
         self.g, self.ls, self.lt = batch[t], local[s], local[t]
+        w = weight.reshape(-1).to(dtype)
+        w_max = w.new_zeros(B).scatter_reduce(0, self.g, w, "amax", include_self=True)
+        w = w / w_max.clamp_min(1e-300)[self.g]
         self.w, self.mask, self.shape = w, mask, (B, M)
         # L = sum_e w_e (e_s - e_t)(e_s - e_t)^T, per graph.
         L = w.new_zeros(B, M, M)
@@ -76,24 +81,23 @@ class WeightedLaplacian:
         # sums to 0, selects the mean-zero correction exactly. Padding rows get 1 on the diagonal (delta = 0 there).
         maskf = mask.to(dtype)
         L = L + maskf[:, :, None] * maskf[:, None, :] / counts.clamp_min(1).to(dtype)[:, None, None]
-        # Floored at lambda itself: with every weight near 0 a purely relative ridge vanishes and L turns singular.
-        lam = ridge * (w.mean().clamp_min(1.0) if w.numel() else w.new_ones(()))
         eye = torch.eye(M, dtype=dtype, device=device)
-        diag = maskf * lam.detach() + (1 - maskf)
+        diag = maskf * ridge + (1 - maskf)
         self.chol = torch.linalg.cholesky(L + eye * diag[:, :, None])
 
     def solve(self, r: Tensor) -> Tensor:
-        """``(E, C)`` edge residuals -> ``(N, C)`` node corrections ``delta``."""
+        """``(E, C)`` edge residuals -> ``(N, C)`` node corrections ``delta`` (in ``r``'s dtype)."""
         B, M = self.shape
         w = self.w[:, None]
-        rhs = r.new_zeros(B, M, r.size(-1))
-        rhs = rhs.index_put((self.g, self.ls), -w * r, accumulate=True)
-        rhs = rhs.index_put((self.g, self.lt), w * r, accumulate=True)
-        return torch.cholesky_solve(rhs, self.chol)[self.mask]
+        r64 = r.to(torch.float64)
+        rhs = r64.new_zeros(B, M, r.size(-1))
+        rhs = rhs.index_put((self.g, self.ls), -w * r64, accumulate=True)
+        rhs = rhs.index_put((self.g, self.lt), w * r64, accumulate=True)
+        return torch.cholesky_solve(rhs, self.chol)[self.mask].to(r.dtype)
 
 
 def refine_translations(rot: Tensor, trans: Tensor, edge_index: Tensor, rel_trans: Tensor, weight: Tensor,
-                        batch: Tensor | None = None, ridge: float = 1e-6) -> Tensor:
+                        batch: Tensor | None = None, ridge: float = 1e-10) -> Tensor:
     r"""Weighted least-squares translations given rotations (scan->world).
 
     Args:
@@ -111,7 +115,7 @@ def refine_translations(rot: Tensor, trans: Tensor, edge_index: Tensor, rel_tran
     s, t = edge_index
     # Residual of each edge at the coarse solution; the correction must cancel it.
     r = trans[s] - trans[t] - (rot[t] @ rel_trans[..., None]).squeeze(-1)  # (E, 3)
-    lap = WeightedLaplacian(edge_index, weight, batch, n, ridge, dtype=trans.dtype)
+    lap = WeightedLaplacian(edge_index, weight, batch, n, ridge)
     return trans + lap.solve(r)
 
 
@@ -125,7 +129,7 @@ def _log_residual(M: Tensor) -> Tensor:
 
 
 def refine_rotations(rot: Tensor, edge_index: Tensor, rel_rot: Tensor, weight: Tensor,
-                     batch: Tensor | None = None, iters: int = 3, ridge: float = 1e-6) -> Tensor:
+                     batch: Tensor | None = None, iters: int = 3, ridge: float = 1e-10) -> Tensor:
     r"""Weighted rotation averaging by ``iters`` Gauss-Newton steps from ``rot`` (module docstring).
 
     Args:
@@ -143,7 +147,7 @@ def refine_rotations(rot: Tensor, edge_index: Tensor, rel_rot: Tensor, weight: T
     if iters <= 0:
         return rot
     s, t = edge_index
-    lap = WeightedLaplacian(edge_index, weight, batch, n, ridge, dtype=rot.dtype)
+    lap = WeightedLaplacian(edge_index, weight, batch, n, ridge)
     R = rot
     for _ in range(iters):
         omega = _log_residual(R[t] @ rel_rot @ R[s].transpose(-1, -2))  # (E, 3)

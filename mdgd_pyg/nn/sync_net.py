@@ -25,6 +25,9 @@ network is fed what the reference is fed: the rows of ``R_i^T`` and ``-R_i^T t_i
   weights (:func:`~mdgd_pyg.nn.refine.refine_rotations`), the rotation counterpart of the translation refinement,
   differentiable, so the rotation loss trains ``edge_weight`` too. Translations are then converted and refined with
   the refined rotations. ``rot_coarse`` keeps the head's rotations (the loss supervises both).
+* **Residual feedback** (``residual_feedback=True``; not in the paper, the recipe's choice): every round's poses
+  are computed (heads and refinements), and the per-edge residuals of the measurements at those poses feed the
+  next round's edge confidences.
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ import torch
 from torch import Tensor, nn
 
 from mdgd_pyg.errors import GraphError
-from mdgd_pyg.geometry import make_se3, rotation_6d_to_matrix
+from mdgd_pyg.geometry import geodesic_angle, make_se3, rotation_6d_to_matrix
 from mdgd_pyg.nn.mlp import MLP
 from mdgd_pyg.nn.refine import refine_rotations, refine_translations
 from mdgd_pyg.nn.updates import AbsoluteUpdate, RelativeUpdate
@@ -111,6 +114,11 @@ class MotionSyncNet(nn.Module):
         refine_inputs (str, optional): relative poses the refinements fit: ``"predicted"`` (the relative heads'
             outputs, as the paper's translation refinement) or ``"measured"`` (the graph's ``rel_pose``).
             (default: ``"predicted"``; the training recipe: ``"measured"``)
+        residual_feedback (bool, optional): after each round but the last, the residuals of the measured relative
+            poses at that round's poses (rotation angle, ``log1p(|translation| / scale)``, detached) are embedded
+            and added to the edge confidence features: the next round sees which edges disagree with the current
+            solution, a learned counterpart of IRLS re-weighting (not in the paper). (default: ``False``; the
+            training recipe: ``True``)
 
     Shapes:
         - **input:** a :class:`~mdgd_pyg.data.PoseGraph` or a ``Batch`` of them with ``edge_index (2, E)``,
@@ -125,7 +133,7 @@ class MotionSyncNet(nn.Module):
                  node_feature: Literal["target", "source"] = "target",
                  conf_update: Literal["aggregate", "self"] = "aggregate",
                  gauge: Literal["root", "none"] = "root", refine: bool = True, rot_refine_iters: int = 0,
-                 refine_inputs: Literal["predicted", "measured"] = "predicted"):
+                 refine_inputs: Literal["predicted", "measured"] = "predicted", residual_feedback: bool = False):
         super().__init__()
         if hop_norm not in ("log1p", "none"):
             raise ValueError(f"hop_norm must be 'log1p' or 'none', got {hop_norm!r}")
@@ -136,6 +144,7 @@ class MotionSyncNet(nn.Module):
             raise ValueError(f"refine_inputs must be 'predicted' or 'measured', got {refine_inputs!r}")
         self.hop_norm, self.gauge, self.refine = hop_norm, gauge, refine
         self.rot_refine_iters, self.refine_inputs = int(rot_refine_iters), refine_inputs
+        self.residual_feedback = bool(residual_feedback)
         self.edge_conf_dim, self.node_conf_dim = edge_conf_dim, node_conf_dim
         half = max(dim // 2, 1)
         self.rel_rotation_proj = MLP(9, half, dim)
@@ -162,6 +171,8 @@ class MotionSyncNet(nn.Module):
         self.abs_translation_head = MLP(dim, half, 3)
         self.rel_translation_head = MLP(dim, half, 3)
         self.weight_head = MLP(conf_dim, conf_dim, 1)
+        if self.residual_feedback:
+            self.residual_proj = MLP(2, half, conf_dim)
 
     def reset_parameters(self) -> None:
         for m in self.children():
@@ -242,11 +253,26 @@ class MotionSyncNet(nn.Module):
                 ht, c = self.abs_translation(ht, c, edge_index, torch.cat((eR, et), -1), ce)
             for _ in range(self.rel_num):
                 et, ce = self.rel_translation(et, ce, edge_index, ht, c, extra=eR)
-            if all_rounds or it == self.num_rounds - 1:
-                rounds.append(self._heads(hR, ht, eR, et, ce, edge_index, batch, sc_n, sc_e, anchor, rel))
+            last = it == self.num_rounds - 1
+            if all_rounds or last or self.residual_feedback:
+                r = self._heads(hR, ht, eR, et, ce, edge_index, batch, sc_n, sc_e, anchor, rel)
+                if all_rounds or last:
+                    rounds.append(r)
+                if self.residual_feedback and not last:
+                    ce = ce + self.residual_proj(self._residuals(r, edge_index, rel, sc_e))
         last = rounds[-1]
         return SyncOutput(last.rot, last.trans, last.trans_coarse, last.rel_rot, last.rel_trans, last.edge_weight,
                           last.rot_coarse, rounds=rounds)
+
+    @staticmethod
+    def _residuals(r: SyncRound, edge_index: Tensor, rel: Tensor, sc_e: Tensor) -> Tensor:
+        """``(E, 2)`` detached residuals of the measured ``T_ts`` at the round's poses: rotation angle (rad) and
+        ``log1p(|t_s - t_t - R_t t_ts| / scale)``."""
+        s, t = edge_index
+        R, tr = r.rot.detach(), r.trans.detach()
+        ang = geodesic_angle(R[t].transpose(-1, -2) @ R[s], rel[:, :3, :3])
+        dt = tr[s] - tr[t] - (R[t] @ rel[:, :3, 3:]).squeeze(-1)
+        return torch.stack((ang, torch.log1p(dt.norm(dim=-1) / sc_e.squeeze(-1))), -1)
 
     def _heads(self, hR, ht, eR, et, ce, edge_index, batch, sc_n, sc_e, anchor, rel) -> SyncRound:
         rot_c = rotation_6d_to_matrix(self.abs_rotation_head(hR)).transpose(-1, -2)

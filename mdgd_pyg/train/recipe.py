@@ -62,8 +62,10 @@ class Recipe:
     trans_range: float = 0.5
     subsample: float = 0.5
     init_noise_deg: float = 0.0  # perturb the spanning-tree init in training so that copying it is not optimal
-    # MotionSyncNet options (docs/training.md): the weighted rotation refinement on the measured relative poses.
-    sync_net: dict = field(default_factory=lambda: {"rot_refine_iters": 3, "refine_inputs": "measured"})
+    # MotionSyncNet options (docs/training.md): the weighted rotation refinement on the measured relative poses and
+    # the residual feedback between rounds; {} is the paper's network.
+    sync_net: dict = field(default_factory=lambda: {"rot_refine_iters": 3, "refine_inputs": "measured",
+                                                    "residual_feedback": True})
     val_graphs_per_scene: int = 3
     workers: int = 2
     seed: int = 0

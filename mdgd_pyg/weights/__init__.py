@@ -16,7 +16,8 @@ import torch
 
 from mdgd_pyg.errors import FormatError
 
-__all__ = ["WEIGHTS_DIR", "load_pretrained", "load_overlap_net", "load_sync_net", "predict_overlap", "provenance"]
+__all__ = ["WEIGHTS_DIR", "load_pretrained", "load_overlap_net", "load_sync_net", "predict_overlap", "provenance",
+           "default_overlap_net", "set_default_overlap_net"]
 
 WEIGHTS_DIR = Path(__file__).resolve().parent
 
@@ -59,6 +60,24 @@ def load_pretrained(directory: str | Path | None = None):
     return load_overlap_net(d / "overlap.pt"), load_sync_net(d / "sync.pt")
 
 
+_DEFAULT_OVERLAP: dict = {}
+
+
+def default_overlap_net():
+    """The OverlapNet that :func:`predict_overlap` uses without ``model=``: the shipped one, loaded once."""
+    if "overlap" not in _DEFAULT_OVERLAP:
+        _DEFAULT_OVERLAP["overlap"] = load_overlap_net()
+    return _DEFAULT_OVERLAP["overlap"]
+
+
+def set_default_overlap_net(model) -> None:
+    """Use ``model`` wherever no OverlapNet is given (e.g. ``register_scans(overlap="learned")``); ``None`` goes
+    back to the shipped weights."""
+    _DEFAULT_OVERLAP.pop("overlap", None)
+    if model is not None:
+        _DEFAULT_OVERLAP["overlap"] = model
+
+
 def predict_overlap(stats: dict, model=None) -> np.ndarray:
     """Learned overlap score ``(N, N)`` (symmetric, zero diagonal) from the ``stats`` dict of
     :func:`mdgd_pyg.pipeline.register_scans` (``n_matches``, ``consistency``, ``match_stats``, ``n_keypoints``).
@@ -67,7 +86,7 @@ def predict_overlap(stats: dict, model=None) -> np.ndarray:
     """
     from mdgd_pyg.train.features import overlap_features
 
-    net = load_overlap_net() if model is None else model
+    net = default_overlap_net() if model is None else model
     x = torch.from_numpy(overlap_features(stats))
     was_training = net.training
     net.eval()

@@ -17,7 +17,8 @@ def small_net(**kw):
 
 
 # The paper's network, and with the weighted rotation refinement on the measured relative poses (the recipe's).
-VARIANTS = [{}, {"rot_refine_iters": 2, "refine_inputs": "measured"}]
+VARIANTS = [{}, {"rot_refine_iters": 2, "refine_inputs": "measured"},
+            {"rot_refine_iters": 2, "refine_inputs": "measured", "residual_feedback": True}]
 
 
 def test_default_size_matches_reference():
@@ -109,7 +110,8 @@ def test_translations_are_scale_normalised(pose_graph_factory, kw):
     torch.testing.assert_close(b.rel_trans, 10 * a.rel_trans, atol=1e-4, rtol=1e-4)
 
 
-@pytest.mark.parametrize("conf_update,kw", [("aggregate", {}), ("self", {}), ("aggregate", VARIANTS[1])])
+@pytest.mark.parametrize("conf_update,kw", [("aggregate", {}), ("self", {}), ("aggregate", VARIANTS[1]),
+                                            ("aggregate", VARIANTS[2])])
 def test_gradients_reach_every_parameter(pose_graph_factory, conf_update, kw):
     g = pose_graph_factory(7, 3, seed=6)
     net = small_net(conf_update=conf_update, **kw).train()
@@ -183,3 +185,17 @@ def test_rotation_refinement_is_wired_to_its_inputs(pose_graph_factory, inputs):
     assert plain.rot_coarse is None
     with pytest.raises(ValueError, match="refine_inputs"):
         MotionSyncNet(refine_inputs="gt")
+
+
+def test_residual_feedback_changes_the_later_rounds_only(pose_graph_factory):
+    """Same weights: the first round is identical with and without the feedback, the last one is not."""
+    g = pose_graph_factory(8, 3, seed=10)
+    fb = small_net(rot_refine_iters=2, refine_inputs="measured", residual_feedback=True).eval()
+    plain = small_net(rot_refine_iters=2, refine_inputs="measured").eval()
+    plain.load_state_dict({k: v for k, v in fb.state_dict().items() if not k.startswith("residual_proj")})
+    with torch.no_grad():
+        a, b = fb(g, all_rounds=True), plain(g, all_rounds=True)
+    torch.testing.assert_close(a.rounds[0].rot, b.rounds[0].rot)
+    assert (a.rot - b.rot).abs().max() > 1e-4
+    with pytest.raises(RuntimeError, match="residual_proj"):
+        plain.load_state_dict(fb.state_dict())
