@@ -24,8 +24,8 @@ between steps (no robust re-weighting: the network's weights are the only robust
 factorised once.
 
 Normal equations are accumulated per edge (O(|E|)); each graph of a batch gets a dense ``N_b x N_b`` Cholesky
-solve in float64, padded to the largest graph (cheap for ``N_b`` up to ~1000). Gradients reach the starting poses, ``weight``
-and the relative measurements unless the caller detaches them.
+solve in float64, padded to the largest graph (cheap for ``N_b`` up to ~1000). Gradients reach the starting poses,
+``weight`` and the relative measurements unless the caller detaches them.
 """
 
 from __future__ import annotations
