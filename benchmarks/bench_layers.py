@@ -6,11 +6,12 @@ Graphs: N scans on a random walk, each with k = 10 in-edges from its nearest sca
 poses (2 deg, 2 cm), noisy initial poses. Rows: one scene of N = 30, 60, 120, 480 and a batch of 32 scenes of
 N = 60 (one Batch for the network; HR-IRLS solves the 32 scenes one after another). The network (default sizes:
 64-d, 4 heads, T = 4, abs_num 2, rel_num 1) runs in eval mode under no_grad with untrained weights (time does not
-depend on the weights). Time: median of ``--repeats`` runs after one warm-up, wall clock and process CPU time
-(the CPU time is less sensitive to other jobs on a shared machine). Peak memory: every configuration
-runs in a fresh subprocess (BLAS/OpenMP threads = ``--threads``); reported is the peak resident set size
-(``ru_maxrss``) minus the resident size after building the inputs and the model, so it covers torch's and NumPy's
-allocators too (tracemalloc only sees Python objects).
+depend on the weights); "shipped config" is the same network with the training recipe's options (weighted
+rotation refinement, measured inputs, residual feedback: ``Recipe().sync_net``), as shipped. Time: median of
+``--repeats`` runs after one warm-up, wall clock and process CPU time (the CPU time is less sensitive to other
+jobs on a shared machine). Peak memory: every configuration runs in a fresh subprocess (BLAS/OpenMP threads =
+``--threads``); reported is the peak resident set size (``ru_maxrss``) minus the resident size after building the
+inputs and the model, so it covers torch's and NumPy's allocators too (tracemalloc only sees Python objects).
 """
 
 from __future__ import annotations
@@ -73,13 +74,14 @@ def rss_kb() -> int:
 def run_one(method: str, n: int, b: int, repeats: int, threads: int) -> dict:
     torch.set_num_threads(threads)
     graphs = [make_graph(n, seed=i) for i in range(b)]
-    if method == "net":
+    if method in ("net", "net-recipe"):
         from torch_geometric.data import Batch
 
         from mdgd_pyg.nn import MotionSyncNet
+        from mdgd_pyg.train.recipe import Recipe
 
         torch.manual_seed(0)
-        net = MotionSyncNet().eval()
+        net = MotionSyncNet(**(Recipe().sync_net if method == "net-recipe" else {})).eval()
         data = Batch.from_data_list(graphs) if b > 1 else graphs[0]
 
         def fn():
@@ -119,14 +121,14 @@ def main() -> int:
     try:
         import mdgd_pyg.sync  # noqa: F401
 
-        methods = ["net", "hr-irls"]
+        methods = ["net", "net-recipe", "hr-irls"]
     except ImportError:
-        methods = ["net"]
+        methods = ["net", "net-recipe"]
     rows = []
     for n, b in SIZES:
         res = {}
         for m in methods:
-            reps = args.repeats if m == "net" or n * b <= 120 else 1  # HR-IRLS is slow on big inputs
+            reps = args.repeats if m != "hr-irls" or n * b <= 120 else 1  # HR-IRLS is slow on big inputs
             cmd = [sys.executable, __file__, "--one", m, str(n), str(b), "--repeats", str(reps),
                    "--threads", str(args.threads)]
             env = dict(os.environ, **{v: str(args.threads) for v in THREAD_VARS})
@@ -137,19 +139,21 @@ def main() -> int:
         print(f"N={n:4d} B={b:2d} " + "  ".join(
             f"{m}: {r['seconds']:.4f} s (cpu {r['cpu_seconds']:.4f} s) {r['peak_mb']:.1f} MB"
             for m, r in res.items()), flush=True)
-    head = "| scenes x N | edges | MotionSyncNet s (cpu s) | MotionSyncNet peak MB |"
-    sep = "|---|---|---|---|"
+    head = ("| scenes x N | edges | MotionSyncNet s (cpu s) | MotionSyncNet peak MB | shipped config s (cpu s) | "
+            "shipped config peak MB |")
+    sep = "|---|---|---|---|---|---|"
     if "hr-irls" in methods:
-        head += " hr-irls s (cpu s) | hr-irls peak MB | speed-up wall (cpu) |"
+        head += " hr-irls s (cpu s) | hr-irls peak MB | speed-up of the shipped config, wall (cpu) |"
         sep += "---|---|---|"
     lines = [head, sep]
     for n, b, res in rows:
-        r = res["net"]
-        line = f"| {b} x {n} | {r['edges']} | {r['seconds']:.4f} ({r['cpu_seconds']:.4f}) | {r['peak_mb']:.1f} |"
+        r, q = res["net"], res["net-recipe"]
+        line = (f"| {b} x {n} | {r['edges']} | {r['seconds']:.4f} ({r['cpu_seconds']:.4f}) | {r['peak_mb']:.1f} | "
+                f"{q['seconds']:.4f} ({q['cpu_seconds']:.4f}) | {q['peak_mb']:.1f} |")
         if "hr-irls" in res:
             h = res["hr-irls"]
             line += (f" {h['seconds']:.4f} ({h['cpu_seconds']:.4f}) | {h['peak_mb']:.1f} | "
-                     f"{h['seconds'] / r['seconds']:.1f}x ({h['cpu_seconds'] / r['cpu_seconds']:.1f}x) |")
+                     f"{h['seconds'] / q['seconds']:.1f}x ({h['cpu_seconds'] / q['cpu_seconds']:.1f}x) |")
         lines.append(line)
     table = "\n".join(lines)
     print(table)

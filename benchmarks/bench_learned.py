@@ -535,6 +535,21 @@ def table_semireal(res: dict, methods: Sequence[str]) -> str:
     return "\n".join(lines)
 
 
+SEED_METHODS = ("mdgd", "hr-irls", "gtsam")
+
+
+def table_seeds(seed_rows: list, seeds: Sequence[int]) -> str:
+    by = {(seed, r.method): r for seed, r in seed_rows}
+    lines = ["| method | " + " | ".join(f"seed {s}" for s in seeds) + " | mean |",
+             "|---|" + "---|" * (len(seeds) + 1)]
+    for m in SEED_METHODS:
+        rs = [by[(s, m)] for s in seeds]
+        cells = [f"{100 * r.rr:.1f} / {100 * r.rr_lo:.1f}" for r in rs]
+        mean = f"{100 * np.mean([r.rr for r in rs]):.1f} / {100 * np.mean([r.rr_lo for r in rs]):.1f}"
+        lines.append(f"| {m} | " + " | ".join(cells) + f" | {mean} |")
+    return "\n".join(lines)
+
+
 def table_synth(res: dict, methods: Sequence[str]) -> str:
     head = "| method | " + " | ".join(f"{g.capitalize()} RR % | {g.capitalize()} RE mean / med (deg) | "
                                      f"{g.capitalize()} TE mean / med (vox) | {g.capitalize()} s" for g in GRAPHS)
@@ -611,6 +626,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--rooms", type=int, default=None)
     ap.add_argument("--objects", type=int, default=None)
     ap.add_argument("--skip-open3d", action="store_true")
+    ap.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2],
+                    help="measurement seeds of the semi-real Sparse seed table (default 0 1 2; none: skip it)")
     ap.add_argument("--cache-dir", type=Path, default=ROOT / "runs" / "cache")
     ap.add_argument("--out", type=Path, default=None, help="write the markdown report (benchmarks/results/learned.md)")
     args = ap.parse_args(argv)
@@ -639,6 +656,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         t0 = time.perf_counter()
         semi, scene_names = run_semireal(models, semi_methods, 2 if args.quick else None)
         log(f"semireal: {time.perf_counter() - t0:.0f} s")
+    seed_rows = []
+    if "semireal" in sections and have_data and args.seeds and not args.quick:
+        for seed in args.seeds:
+            rows = bench_sync.run_benchmark(list(SEED_METHODS), ("sparse",), seed,
+                                            scenes=bench_sync.list_benchmark_scenes(bench_sync.DATA))
+            seed_rows += [(seed, r) for r in rows]
+        log(f"semireal seeds {args.seeds}: done")
     runs = RealRuns(models, ["kitchen"] if args.quick else ["kitchen", "bunny"]) if have_data else None
     real = None
     if runs is not None and any(s in sections for s in ("real", "time")):
@@ -654,6 +678,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         parts.append(f"## Semi-real 3DMatch (Table I layout)\n\n{len(scene_names)} scenes, seed 0, bench_sync's "
                      "measurement model (edge_conf = its overlap estimate, ICR, IPR).\n\n"
                      + table_semireal(semi, main_methods))
+    if seed_rows:
+        parts.append(f"## Semi-real Sparse graphs over measurement seeds {', '.join(map(str, args.seeds))}\n\n"
+                     "RR % 3DMatch / 3DLoMatch per seed (seed 0 is the table above) and the mean.\n\n"
+                     + table_seeds(seed_rows, args.seeds))
     if "real" in sections and real:
         parts.append("## Real scans through the pipeline\n\nKitchen: RR over the 3DMatch + 3DLoMatch gt.log pairs "
                      "among fragments 0-5, re/te over all 15 pairs (deg, m). Bunny: all 45 pairs, share within 2 deg "
