@@ -119,6 +119,9 @@ class MotionSyncNet(nn.Module):
             and added to the edge confidence features: the next round sees which edges disagree with the current
             solution, a learned counterpart of IRLS re-weighting (not in the paper). (default: ``False``; the
             training recipe: ``True``)
+        trans_weight (bool, optional): a second weight head for the translation refinement, so that an edge with a
+            good rotation and a bad translation can count for one and not the other (``edge_weight`` stays the
+            rotation weight; not in the paper). (default: ``False``)
 
     Shapes:
         - **input:** a :class:`~mdgd_pyg.data.PoseGraph` or a ``Batch`` of them with ``edge_index (2, E)``,
@@ -133,7 +136,8 @@ class MotionSyncNet(nn.Module):
                  node_feature: Literal["target", "source"] = "target",
                  conf_update: Literal["aggregate", "self"] = "aggregate",
                  gauge: Literal["root", "none"] = "root", refine: bool = True, rot_refine_iters: int = 0,
-                 refine_inputs: Literal["predicted", "measured"] = "predicted", residual_feedback: bool = False):
+                 refine_inputs: Literal["predicted", "measured"] = "predicted", residual_feedback: bool = False,
+                 trans_weight: bool = False):
         super().__init__()
         if hop_norm not in ("log1p", "none"):
             raise ValueError(f"hop_norm must be 'log1p' or 'none', got {hop_norm!r}")
@@ -173,6 +177,8 @@ class MotionSyncNet(nn.Module):
         self.weight_head = MLP(conf_dim, conf_dim, 1)
         if self.residual_feedback:
             self.residual_proj = MLP(2, half, conf_dim)
+        # Optional second weight head for the translation refinement (edge_weight stays the rotation weight).
+        self.trans_weight_head = MLP(conf_dim, conf_dim, 1) if trans_weight else None
 
     def reset_parameters(self) -> None:
         for m in self.children():
@@ -288,7 +294,9 @@ class MotionSyncNet(nn.Module):
         trans = trans_c
         if self.refine:
             t_in = rel[:, :3, 3] if self.refine_inputs == "measured" else rel_trans.detach()
-            trans = refine_translations(rot.detach(), trans_c, edge_index, t_in, weight, batch)
+            w_t = weight if self.trans_weight_head is None else \
+                torch.sigmoid(self.trans_weight_head(ce)).squeeze(-1)
+            trans = refine_translations(rot.detach(), trans_c, edge_index, t_in, w_t, batch)
         if anchor is not None:
             Rb, tb = anchor[batch, :3, :3], anchor[batch, :3, 3]
             rot = Rb @ rot

@@ -111,7 +111,8 @@ def test_translations_are_scale_normalised(pose_graph_factory, kw):
 
 
 @pytest.mark.parametrize("conf_update,kw", [("aggregate", {}), ("self", {}), ("aggregate", VARIANTS[1]),
-                                            ("aggregate", VARIANTS[2])])
+                                            ("aggregate", VARIANTS[2]),
+                                            ("aggregate", {**VARIANTS[2], "trans_weight": True})])
 def test_gradients_reach_every_parameter(pose_graph_factory, conf_update, kw):
     g = pose_graph_factory(7, 3, seed=6)
     net = small_net(conf_update=conf_update, **kw).train()
@@ -199,3 +200,17 @@ def test_residual_feedback_changes_the_later_rounds_only(pose_graph_factory):
     assert (a.rot - b.rot).abs().max() > 1e-4
     with pytest.raises(RuntimeError, match="residual_proj"):
         plain.load_state_dict(fb.state_dict())
+
+
+def test_translation_weight_head_feeds_only_the_translation_refinement(pose_graph_factory):
+    """With trans_weight the translation refinement uses its own weights; without it, the rotation weights."""
+    from mdgd_pyg.nn import refine_translations
+
+    g = pose_graph_factory(8, 3, seed=11)
+    t_meas = g.rel_pose.float()[:, :3, 3]
+    for trans_weight in (False, True):
+        with torch.no_grad():
+            out = small_net(rot_refine_iters=2, refine_inputs="measured", trans_weight=trans_weight).eval()(g)
+        same = refine_translations(out.rot, out.trans_coarse, g.edge_index, t_meas, out.edge_weight)
+        gap = float((out.trans - same).abs().max())
+        assert (gap > 1e-4) if trans_weight else (gap < 1e-4)
