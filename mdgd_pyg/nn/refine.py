@@ -34,7 +34,7 @@ import torch
 from torch import Tensor
 from torch_geometric.utils import to_dense_batch
 
-from mdgd_pyg.geometry import so3_exp
+from mdgd_pyg.geometry import so3_exp, so3_log
 
 __all__ = ["refine_translations", "refine_rotations", "WeightedLaplacian"]
 
@@ -119,15 +119,6 @@ def refine_translations(rot: Tensor, trans: Tensor, edge_index: Tensor, rel_tran
     return trans + lap.solve(r)
 
 
-def _log_residual(M: Tensor) -> Tensor:
-    """``log M`` ``(E, 3)`` of residual rotations ``(E, 3, 3)`` with a finite gradient at ``M = I`` (where
-    :func:`~mdgd_pyg.geometry.so3_log`'s norm has none); an exact half turn gives 0 (its axis is undefined)."""
-    v = 0.5 * torch.stack((M[:, 2, 1] - M[:, 1, 2], M[:, 0, 2] - M[:, 2, 0], M[:, 1, 0] - M[:, 0, 1]), -1)
-    cos = ((M[:, 0, 0] + M[:, 1, 1] + M[:, 2, 2] - 1) / 2).clamp(-1, 1)
-    sin = ((v * v).sum(-1) + 1e-24).sqrt()
-    return (torch.atan2(sin, cos) / sin)[:, None] * v
-
-
 def refine_rotations(rot: Tensor, edge_index: Tensor, rel_rot: Tensor, weight: Tensor,
                      batch: Tensor | None = None, iters: int = 3, ridge: float = 1e-10) -> Tensor:
     r"""Weighted rotation averaging by ``iters`` Gauss-Newton steps from ``rot`` (module docstring).
@@ -150,7 +141,7 @@ def refine_rotations(rot: Tensor, edge_index: Tensor, rel_rot: Tensor, weight: T
     lap = WeightedLaplacian(edge_index, weight, batch, n, ridge)
     R = rot
     for _ in range(iters):
-        omega = _log_residual(R[t] @ rel_rot @ R[s].transpose(-1, -2))  # (E, 3)
+        omega = so3_log(R[t] @ rel_rot @ R[s].transpose(-1, -2))  # (E, 3); finite gradient at M = I
         x = lap.solve(-omega)  # x_s - x_t ~ omega_e
         R = so3_exp(x) @ R
     return R
