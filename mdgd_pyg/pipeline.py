@@ -638,12 +638,12 @@ def register_scans(
 
 
 def _build_graph(n: int, used: list[tuple[int, int]], records: dict, score: np.ndarray, voxel_size: float,
-                 mode: str, k: int, conf_score: np.ndarray | None = None):
+                 mode: str, k: int, conf_score: np.ndarray):
     """The :class:`PoseGraph` of the registered pairs ``used`` (``(i, j)`` carries ``T_ij``: edge ``j -> i``).
 
     ``sparse``: the directed top-k edges whose pair registered (``u`` choosing ``v`` is the edge ``v -> u``, both
     directions when both chose each other, as MDGD); ``full`` / ``pruned``: both directions of every used pair.
-    ``edge_conf = [overlap, ICR, IPR]`` with the overlap from ``conf_score`` (default ``score``);
+    ``edge_conf = [overlap, ICR, IPR]`` with the overlap from ``conf_score`` (``score`` or the OverlapNet's estimate);
     ``edge_weight = score * inliers / 100`` (SGHR's prior weight);
     ``scale``: :func:`~mdgd_pyg.graph.construction.translation_scale` (median measured translation, >= 10 voxels).
     """
@@ -665,7 +665,7 @@ def _build_graph(n: int, used: list[tuple[int, int]], records: dict, score: np.n
         rec = records[(min(s, t), max(s, t))]
         T = rec.T_ij  # maps j = max into i = min: the edge max -> min
         rel.append(T if s > t else se3_inverse(T))
-        conf.append([(score if conf_score is None else conf_score)[s, t], rec.icr, rec.ipr])
+        conf.append([conf_score[s, t], rec.icr, rec.ipr])
         weight.append(max(score[s, t], 1e-3) * max(rec.n_inliers, 1) / 100.0)
     rel = np.stack(rel)
     ei = np.array(edges, dtype=np.int64).T.reshape(2, -1)

@@ -133,17 +133,22 @@ def test_each_pair_registered_once_and_only_top_k(monkeypatch, boxes):
     assert len(registered) <= r.num_scans * 1  # k = 1: at most N registrations, not N(N-1)/2 = 6
 
 
-def test_overlap_score_is_replaceable(boxes):
-    scans, _ = boxes
-    seen = {}
+def prefer_pair_0_2(seen: dict):
+    """An overlap callable for 3 scans that ranks pair (0, 2) first (0.9, the rest 0.1) and records the stats."""
 
-    def prefer_0_2(stats, feats):
+    def score(stats, feats):
         seen.update(stats)
         o = np.full((3, 3), 0.1)
         o[0, 2] = o[2, 0] = 0.9
         return o
 
-    r = register_scans(scans, overlap=prefer_0_2, k=1, icp=False, refine=0, **fast())
+    return score
+
+
+def test_overlap_score_is_replaceable(boxes):
+    scans, _ = boxes
+    seen = {}
+    r = register_scans(scans, overlap=prefer_pair_0_2(seen), k=1, icp=False, refine=0, **fast())
     assert r.pair(0, 2).chosen and r.overlap[0, 2] == pytest.approx(0.9)
     assert seen["match_stats"].shape == (3, 3, 8) and seen["n_matches"][0, 1] == r.pair(0, 1).n_matches
 
@@ -155,16 +160,8 @@ def test_learned_sync_reads_the_overlap_estimate_and_classical_the_ranking(boxes
 
     scans, _ = boxes
     seen = {}
-
-    def ranking(stats, feats):
-        seen.update(stats)
-        o = np.full((3, 3), 0.1)
-        o[0, 2] = o[2, 0] = 0.9
-        return o
-
-    est = None
     for sync in ("mdgd", "hr-irls"):
-        r = register_scans(scans, overlap=ranking, sync=sync, k=1, icp=False, refine=0, **fast())
+        r = register_scans(scans, overlap=prefer_pair_0_2(seen), sync=sync, k=1, icp=False, refine=0, **fast())
         s, t = r.graph.edge_index
         col = r.graph.edge_conf[:, 0].numpy()
         assert r.pair(0, 2).chosen and r.overlap[0, 2] == pytest.approx(0.9)

@@ -289,6 +289,8 @@ class MotionSyncNet(nn.Module):
         if self.rot_refine_iters > 0:
             R_in = rel[:, :3, :3] if self.refine_inputs == "measured" else rel_rot
             rot = refine_rotations(rot_c, edge_index, R_in, weight, batch, iters=self.rot_refine_iters)
+        else:
+            rot_c = None  # the head's rotations are the output
         trans_w = self.abs_translation_head(ht) * sc_n
         trans_c = -(rot.detach() @ trans_w[..., None]).squeeze(-1)
         trans = trans_c
@@ -300,9 +302,7 @@ class MotionSyncNet(nn.Module):
         if anchor is not None:
             Rb, tb = anchor[batch, :3, :3], anchor[batch, :3, 3]
             rot = Rb @ rot
-            rot_c = Rb @ rot_c
+            rot_c = None if rot_c is None else Rb @ rot_c
             trans = (Rb @ trans[..., None]).squeeze(-1) + tb
             trans_c = (Rb @ trans_c[..., None]).squeeze(-1) + tb
-        if self.rot_refine_iters <= 0:
-            rot_c = None
         return SyncRound(rot, trans, trans_c, rel_rot, rel_trans, weight, rot_c)

@@ -279,11 +279,11 @@ def run_sync_stage(r: Recipe, overlap_model, train: Sequence[SceneCache], val: S
     val_graphs = _val_graphs(val, val_scores, r, r.val_graphs_per_scene)
     torch.manual_seed(r.sync.seed)
     model = MotionSyncNet(**r.sync_net)
-    model.init_kwargs = dict(r.sync_net)  # the periodic checkpoints rebuild the same network
+    model.init_kwargs = dict(r.sync_net)  # every checkpoint of it (periodic and final) rebuilds the same network
     meta = {"recipe": r.name, "edge_conf": ["overlap", "icr", "ipr"], "node_conf": ["cum_weight", "hops"]}
     hist = train_sync(model, ds, r.sync, val_graphs=[gr for gr, _ in val_graphs], progress=progress,
                       checkpoint=out_dir / "sync.last.pt", checkpoint_meta=meta)
-    save_checkpoint(out_dir / "sync.pt", model, meta, kwargs=dict(r.sync_net))
+    save_checkpoint(out_dir / "sync.pt", model, meta)  # kwargs: model.init_kwargs
     last = out_dir / "sync.last.pt"
     if last.exists():
         last.unlink()
