@@ -106,3 +106,22 @@ def test_consistent_outliers_agree_on_one_wrong_pose():
                     assert not torch.allclose(cands[a], poses[k], atol=1e-3)  # a wrong pose
                     agreeing += 1
     assert agreeing >= 5
+
+
+def test_heteroscedastic_variant_scales_inlier_noise_with_overlap():
+    """noise_overlap_exp > 0: low-overlap inliers are noisier than high-overlap ones; 0 is the default model."""
+    n = 40
+    poses, pairs, o = _scene(n, seed=3)
+    base = MeasurementParams(outliers=False)
+    het = base.replace(noise_overlap_exp=1.1)
+    a = simulate_measurements(poses, pairs, o, np.random.default_rng(2), base)
+    b = simulate_measurements(poses, pairs, o, np.random.default_rng(2), het)
+    c = simulate_measurements(poses, pairs, o, np.random.default_rng(2), base.replace(noise_overlap_exp=0.0))
+    assert torch.equal(a.rel_pose, c.rel_pose)
+    ov = o[pairs[0].numpy(), pairs[1].numpy()]
+    ea, _ = pair_errors(a.rel_pose, poses, pairs)
+    eb, _ = pair_errors(b.rel_pose, poses, pairs)
+    ea, eb = np.asarray(ea), np.asarray(eb)
+    low, high = ov < 0.2, ov > 0.6
+    assert np.median(eb[low]) > 2 * np.median(ea[low])  # factor (0.1 / 0.5)^-1.1 ~ 5.9 at o = 0.1
+    assert np.median(eb[high]) < np.median(ea[high])

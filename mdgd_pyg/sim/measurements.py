@@ -7,7 +7,11 @@ For each pair ``(i, j)`` with GT overlap ``o`` (the model and its fit: ``docs/se
   it fails on low overlap, and ``z_i ~ N(0, 1)`` per scan makes some scans (flat walls, repeated
   structure) hard to register with any partner.
 * **Success** (inlier): ``T = T_gt [so3_exp(omega) | dt]``, ``omega ~ N(0, rot_noise^2 I)`` (radians, per
-  axis), ``dt ~ N(0, trans_noise^2 I)`` (metres, per axis).
+  axis), ``dt ~ N(0, trans_noise^2 I)`` (metres, per axis). By default the noise does not depend on the pair;
+  ``noise_overlap_exp = a > 0`` scales both standard deviations by ``clip((o / 0.5)^-a, 0.25, 4)``, the
+  heteroscedastic variant: a real front end registers low-overlap pairs less precisely (on the training scenes'
+  FPFH registrations the median inlier rotation error falls from 1.44 deg at overlap ~0.3 to 0.38 deg at ~0.9,
+  a log-log slope of -1.1; translation -0.8).
 * **Failure** (outlier): with probability ``planar_outliers`` a "planar" failure (dominant planes matched,
   floor kept): ``T = T_gt [R_y(phi) | d]`` with ``R_y`` about scan ``j``'s camera y axis (roughly
   vertical), ``phi ~ U(-planar_max_deg, planar_max_deg)``, ``d ~ N(0, outlier_trans^2)`` in x, z and a
@@ -74,6 +78,7 @@ class MeasurementParams:
     planar_outliers: float = 1.0  # fraction of outliers that keep the vertical axis (planar failures)
     consistent_outliers: float = 0.8  # fraction of outliers explained by one wrong pose of the harder scan
     planar_max_deg: float = 30.0  # planar failures turn by phi ~ U(-planar_max_deg, planar_max_deg)
+    noise_overlap_exp: float = 0.0  # > 0: inlier noise std * clip((o / 0.5)^-exp, 0.25, 4) (heteroscedastic variant)
     overlap_noise: float = 0.15  # std of the overlap estimate
     n_mutual: float = 1500.0  # median number of mutual matches
     inl_base: float = 10.0  # median #inliers of a success = inl_base + inl_per_overlap * o
@@ -177,6 +182,9 @@ def simulate_measurements(
 
     offset = p.node_sigma * (z_node[i.numpy()] + z_node[j.numpy()])
     outlier = u_fail >= success_probability(o, p, offset)
+    if p.noise_overlap_exp > 0:
+        f = np.clip((np.maximum(o, 1e-6) / 0.5) ** -p.noise_overlap_exp, 0.25, 4.0)[:, None]
+        omega, dt = omega * f, dt * f
     noise = make_se3(so3_exp(torch.from_numpy(omega)), torch.from_numpy(dt))
     T_in = T_gt @ noise
     R_out = quaternion_to_matrix(torch.from_numpy(q_out))
