@@ -317,3 +317,36 @@ def test_perturb_init_moves_every_pose_but_the_root_and_is_seeded():
     others = torch.tensor([0, 1, 3, 4, 5])
     assert (ang[others] > 0).all() and (ang[others] < 30).all()
     assert torch.equal(g.init_pose, P)  # the input graph is not modified
+
+
+def test_hard_scans_fail_consistently_with_real_failure_confidences():
+    """inject_hard_scans: one wrong pose per hard scan explains all its replaced measurements, which carry the
+    confidences of the caches' real failures; the input cache is not modified."""
+    from mdgd_pyg.train.augment import failure_confidences, inject_hard_scans
+
+    c = fake_cache(10, seed=12)
+    assert failure_confidences([c]).shape == (0, 3)  # exact measurements: no failure to learn from
+    bad = fake_cache(10, seed=12)
+    bad.rel_pose[0, 1] = np.asarray(make_se3(random_rotation(1, torch.Generator().manual_seed(0)),
+                                             torch.zeros(1, 3, dtype=torch.float64)))[0]
+    bad.icr[0, 1] = bad.icr[1, 0] = 0.01
+    F = failure_confidences([bad])
+    assert F.shape == (1, 3) and F[0, 0] == 0.01
+    before = c.rel_pose.copy()
+    out = inject_hard_scans(c, F, torch.Generator().manual_seed(3), max_scans=1)
+    assert np.array_equal(c.rel_pose, before)  # the cache itself is untouched
+    changed = np.argwhere(np.abs(out.rel_pose - c.rel_pose).sum((2, 3)) > 1e-9)
+    assert len(changed) > 0
+    k = np.bincount(changed[:, 0], minlength=c.n).argmax()
+    js = [j for a, j in changed if a == k]
+    # every changed measurement of k implies the same wrong pose of k, away from its GT pose
+    implied = np.stack([c.gt_pose[j] @ np.linalg.inv(out.rel_pose[k, j]) for j in js])
+    spread = geodesic_angle(torch.from_numpy(implied[:1, :3, :3]).expand(len(js), 3, 3),
+                            torch.from_numpy(implied[:, :3, :3]))
+    off = geodesic_angle(torch.from_numpy(c.gt_pose[k, :3, :3])[None], torch.from_numpy(implied[:1, :3, :3]))
+    assert float(spread.max()) < 1e-6 and np.degrees(float(off)) >= 5.0 - 1e-6
+    for j in js:
+        assert np.allclose(out.rel_pose[j, k], np.linalg.inv(out.rel_pose[k, j]))
+        assert out.icr[k, j] == out.icr[j, k] == 0.01
+    ds = PoseGraphDataset([c], repeats=4, hard_scans=1.0, seed=1)
+    assert ds.failures.shape == (0, 3) and ds.get(0).num_nodes > 0  # no failures known: items stay clean

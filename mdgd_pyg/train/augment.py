@@ -29,7 +29,8 @@ from mdgd_pyg.data.pose_graph import PoseGraph
 from mdgd_pyg.errors import GraphError
 from mdgd_pyg.geometry import make_se3, random_rotation, se3_inverse
 
-__all__ = ["random_frame_changes", "repose", "noisy_overlap", "k_eff", "graph_from_cache"]
+__all__ = ["random_frame_changes", "repose", "noisy_overlap", "k_eff", "graph_from_cache", "failure_confidences",
+           "inject_hard_scans"]
 
 
 def random_frame_changes(n: int, extent: float, generator: torch.Generator | None = None,
@@ -61,6 +62,71 @@ def noisy_overlap(gt_overlap, sigma: float, generator: torch.Generator | None = 
     s = (o + z + z.T).clamp(0.01, 1.0)
     s.fill_diagonal_(0.0)
     return s
+
+
+def failure_confidences(caches, max_deg: float = 15.0) -> np.ndarray:
+    """``(F, 3)`` float64 ``(ICR, IPR, #inliers)`` of every registered pair ``i < j`` of ``caches`` whose estimate
+    is more than ``max_deg`` from GT: the confidences the real front end gives its failures (for
+    :func:`inject_hard_scans`)."""
+    rows = []
+    for c in caches:
+        i, j = np.triu_indices(c.n, k=1)
+        keep = c.ok[i, j]
+        i, j = i[keep], j[keep]
+        gt = np.linalg.inv(c.gt_pose[i]) @ c.gt_pose[j]
+        R = np.einsum("pki,pkj->pij", gt[:, :3, :3], c.rel_pose[i, j][:, :3, :3])
+        ang = np.degrees(np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+        bad = ang > max_deg
+        rows.append(np.stack((c.icr[i, j][bad], c.ipr[i, j][bad], c.n_inliers[i, j][bad].astype(np.float64)), 1))
+    return np.concatenate(rows) if rows else np.zeros((0, 3))
+
+
+def inject_hard_scans(cache, failures: np.ndarray, generator: torch.Generator, max_scans: int | None = None,
+                      max_angle_deg: float = 90.0, trans_std: float = 0.15):
+    r"""A copy of ``cache`` in which a few "hard" scans fail *consistently*: a training augmentation for the failure
+    mode of self-similar scans (repeated structure, symmetric rooms) that robust averaging cannot out-vote, because
+    the wrong registrations of such a scan agree with each other. Our procedural scenes almost never produce it
+    (0.6 % of their failures agree with another failure of the same scan), while the semi-real fit to the published
+    3DMatch tables needs it for most failures (``sim.measurements``, ``consistent_outliers``).
+
+    Each of ``m ~ U{1..max_scans}`` scans ``k`` (default ``max(1, N // 5)``) gets one wrong pose ``P_k E_k`` (``E_k``:
+    rotation by ``U(5, max_angle_deg)`` degrees about a random axis, translation ``N(0, (trans_std * extent)^2)`` per
+    axis), and each of its registered pairs is replaced, with probability ``q ~ U(0.3, 0.7)`` per scan, by the
+    measurement consistent with that pose, ``T_kj <- E_k^{-1} T_kj``, with ``(ICR, IPR, #inliers)`` drawn from the
+    front end's real failures (``failures``, :func:`failure_confidences`). The overlap score is left alone: an
+    overlap estimate sees overlap, not registration success.
+    """
+    from dataclasses import replace
+
+    from mdgd_pyg.geometry import so3_exp
+
+    n = cache.n
+    if n < 3 or len(failures) == 0:
+        return cache
+    hi = max(1, n // 5) if max_scans is None else max(1, int(max_scans))
+    m = int(torch.randint(1, hi + 1, (), generator=generator))
+    hard = torch.randperm(n, generator=generator)[:m].numpy()
+    rel, icr, ipr = cache.rel_pose.copy(), cache.icr.copy(), cache.ipr.copy()
+    n_inl = cache.n_inliers.copy()
+    for k in hard:
+        axis = torch.nn.functional.normalize(torch.randn(3, generator=generator, dtype=torch.float64), dim=0)
+        lo = 5.0
+        ang = (lo + (max_angle_deg - lo) * float(torch.rand((), generator=generator))) * np.pi / 180
+        E = np.eye(4)
+        E[:3, :3] = so3_exp(axis * ang).numpy()
+        E[:3, 3] = torch.randn(3, generator=generator, dtype=torch.float64).numpy() * trans_std * cache.extent
+        q = 0.3 + 0.4 * float(torch.rand((), generator=generator))
+        E_inv = np.linalg.inv(E)
+        for j in np.flatnonzero(cache.ok[k]):
+            if j == k or float(torch.rand((), generator=generator)) >= q:
+                continue
+            rel[k, j] = E_inv @ rel[k, j]
+            rel[j, k] = np.linalg.inv(rel[k, j])
+            f = failures[int(torch.randint(len(failures), (), generator=generator))]
+            icr[k, j] = icr[j, k] = f[0]
+            ipr[k, j] = ipr[j, k] = f[1]
+            n_inl[k, j] = n_inl[j, k] = int(round(f[2]))
+    return replace(cache, rel_pose=rel, icr=icr, ipr=ipr, n_inliers=n_inl)
 
 
 def k_eff(k: int, n: int) -> int:

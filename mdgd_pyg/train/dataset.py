@@ -19,7 +19,13 @@ import torch
 from torch_geometric.data import Dataset
 
 from mdgd_pyg.errors import GraphError
-from mdgd_pyg.train.augment import graph_from_cache, noisy_overlap, random_frame_changes
+from mdgd_pyg.train.augment import (
+    failure_confidences,
+    graph_from_cache,
+    inject_hard_scans,
+    noisy_overlap,
+    random_frame_changes,
+)
 from mdgd_pyg.train.features import overlap_features
 
 __all__ = ["overlap_pairs", "PoseGraphDataset", "perturb_init"]
@@ -69,12 +75,15 @@ class PoseGraphDataset(Dataset):
         k: top-k partners. trans_range: translation of the frame changes in scene extents.
         subsample: probability of using a random subset of ``[min_nodes, N]`` scans instead of all.
         repose: apply random frame changes (``False``: scans as cached, e.g. for debugging).
+        init_noise_deg: see :func:`perturb_init` (0: off).
+        hard_scans: probability that an item gets a few consistently failing scans
+            (:func:`~mdgd_pyg.train.augment.inject_hard_scans`, with the caches' own failure confidences; 0: off).
         seed: base seed; item ``idx`` uses ``seed * 1_000_003 + idx``.
     """
 
     def __init__(self, caches: Sequence, scores: Sequence | None = None, repeats: int = 100, k: int = 10,
                  trans_range: float = 0.5, overlap_noise: float = 0.1, subsample: float = 0.5, min_nodes: int = 4,
-                 repose: bool = True, init_noise_deg: float = 0.0, seed: int = 0):
+                 repose: bool = True, init_noise_deg: float = 0.0, hard_scans: float = 0.0, seed: int = 0):
         super().__init__(None)
         if not caches:
             raise ValueError("PoseGraphDataset needs at least one scene cache")
@@ -85,6 +94,8 @@ class PoseGraphDataset(Dataset):
         self.overlap_noise, self.subsample, self.min_nodes = float(overlap_noise), float(subsample), int(min_nodes)
         self.repose, self.seed = bool(repose), int(seed)
         self.init_noise_deg = float(init_noise_deg)
+        self.hard_scans = float(hard_scans)
+        self.failures = failure_confidences(self.caches) if self.hard_scans > 0 else None
 
     def len(self) -> int:
         return self.repeats * len(self.caches)
@@ -92,6 +103,8 @@ class PoseGraphDataset(Dataset):
     def get(self, idx: int):
         c = self.caches[idx % len(self.caches)]
         g = torch.Generator().manual_seed(self.seed * 1_000_003 + int(idx))
+        if self.hard_scans > 0 and float(torch.rand((), generator=g)) < self.hard_scans:
+            c = inject_hard_scans(c, self.failures, g)
         for attempt in range(5):
             nodes = np.arange(c.n)
             if c.n > self.min_nodes and float(torch.rand((), generator=g)) < self.subsample:
