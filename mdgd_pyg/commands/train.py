@@ -42,9 +42,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--sync-steps", type=int, default=None, help="stage 2 steps (full recipe: 6000)")
     p.add_argument("--init-noise-deg", type=float, default=None,
                    help="stage 2: perturb the spanning-tree init of training graphs by this many degrees (default 0)")
+    p.add_argument("--hard-scans", type=float, default=None,
+                   help="stage 2: share of training graphs with a few consistently failing scans (default 0)")
     p.add_argument("--rot-refine-iters", type=int, default=None,
                    help="Gauss-Newton steps of the network's weighted rotation refinement (full recipe: 3; 0 = the "
                         "paper's network)")
+    p.add_argument("--weight-floor", type=float, default=None,
+                   help="floor of the network's edge weights (MotionSyncNet(weight_floor=...); default 0)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(run=run)
     return p
@@ -72,8 +76,12 @@ def recipe_from_args(args):
         over["sync"] = replace(over.get("sync", r.sync), steps=args.sync_steps)
     if args.init_noise_deg is not None:
         over["init_noise_deg"] = args.init_noise_deg
+    if args.hard_scans is not None:
+        over["hard_scans"] = args.hard_scans
     if args.rot_refine_iters is not None:
         over["sync_net"] = {**r.sync_net, "rot_refine_iters": args.rot_refine_iters}
+    if args.weight_floor is not None:
+        over["sync_net"] = {**over.get("sync_net", r.sync_net), "weight_floor": args.weight_floor}
     if over:
         r = replace(r, **over)
         if r.name in ("full", "quick") and any(k not in ("workers",) for k in over):

@@ -119,6 +119,10 @@ class MotionSyncNet(nn.Module):
             and added to the edge confidence features: the next round sees which edges disagree with the current
             solution, a learned counterpart of IRLS re-weighting (not in the paper). (default: ``False``; the
             training recipe: ``True``)
+        weight_floor (float, optional): edge weights are ``floor + (1 - floor) * sigmoid(logit)``, so that no edge
+            weighs less than ``floor`` (of the largest possible weight, 1) in the refinements; ``0``: the paper's
+            sigmoid, which saturates at ~1e-20 and leaves a node whose edges the network all distrusts tied to its
+            rotation head's guess instead of to its measurements (not in the paper). (default: ``0``)
         trans_weight (bool, optional): a second weight head for the translation refinement, so that an edge with a
             good rotation and a bad translation can count for one and not the other (``edge_weight`` stays the
             rotation weight; not in the paper). (default: ``False``)
@@ -137,8 +141,11 @@ class MotionSyncNet(nn.Module):
                  conf_update: Literal["aggregate", "self"] = "aggregate",
                  gauge: Literal["root", "none"] = "root", refine: bool = True, rot_refine_iters: int = 0,
                  refine_inputs: Literal["predicted", "measured"] = "predicted", residual_feedback: bool = False,
-                 trans_weight: bool = False):
+                 trans_weight: bool = False, weight_floor: float = 0.0):
         super().__init__()
+        if not 0.0 <= weight_floor < 1.0:
+            raise ValueError(f"weight_floor must be in [0, 1), got {weight_floor}")
+        self.weight_floor = float(weight_floor)
         if hop_norm not in ("log1p", "none"):
             raise ValueError(f"hop_norm must be 'log1p' or 'none', got {hop_norm!r}")
         if gauge not in ("root", "none"):
@@ -280,11 +287,15 @@ class MotionSyncNet(nn.Module):
         dt = tr[s] - tr[t] - (R[t] @ rel[:, :3, 3:]).squeeze(-1)
         return torch.stack((ang, torch.log1p(dt.norm(dim=-1) / sc_e.squeeze(-1))), -1)
 
+    def _weight(self, head: nn.Module, ce: Tensor) -> Tensor:
+        w = torch.sigmoid(head(ce)).squeeze(-1)
+        return w if self.weight_floor <= 0 else self.weight_floor + (1.0 - self.weight_floor) * w
+
     def _heads(self, hR, ht, eR, et, ce, edge_index, batch, sc_n, sc_e, anchor, rel) -> SyncRound:
         rot_c = rotation_6d_to_matrix(self.abs_rotation_head(hR)).transpose(-1, -2)
         rel_rot = rotation_6d_to_matrix(self.rel_rotation_head(eR))
         rel_trans = self.rel_translation_head(et) * sc_e
-        weight = torch.sigmoid(self.weight_head(ce)).squeeze(-1)
+        weight = self._weight(self.weight_head, ce)
         rot = rot_c
         if self.rot_refine_iters > 0:
             R_in = rel[:, :3, :3] if self.refine_inputs == "measured" else rel_rot
@@ -296,8 +307,7 @@ class MotionSyncNet(nn.Module):
         trans = trans_c
         if self.refine:
             t_in = rel[:, :3, 3] if self.refine_inputs == "measured" else rel_trans.detach()
-            w_t = weight if self.trans_weight_head is None else \
-                torch.sigmoid(self.trans_weight_head(ce)).squeeze(-1)
+            w_t = weight if self.trans_weight_head is None else self._weight(self.trans_weight_head, ce)
             trans = refine_translations(rot.detach(), trans_c, edge_index, t_in, w_t, batch)
         if anchor is not None:
             Rb, tb = anchor[batch, :3, :3], anchor[batch, :3, 3]

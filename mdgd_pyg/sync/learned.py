@@ -17,7 +17,8 @@ afterwards. The default model is the shipped one (:func:`mdgd_pyg.weights.load_s
 (:func:`set_default_sync_model` swaps it).
 
 ``rot_refine_iters`` overrides the network's weighted rotation refinement for one call (``0``: the paper's rotation
-head; the ``w/o rotation refinement`` ablation).
+head; the ``w/o rotation refinement`` ablation); ``weight_floor`` overrides its edge-weight floor
+(:class:`~mdgd_pyg.nn.MotionSyncNet`).
 
 ``polish=K`` (not in the paper, off by default) runs ``K`` rounds of Geman-McClure IRLS rotation averaging started at
 the network's rotations, with the network's edge weights as priors, then weighted LS translations: the network
@@ -170,16 +171,18 @@ def _polish(prob: SyncProblem, P: np.ndarray, w_net: np.ndarray, iters: int, sig
 @register_method("mdgd")
 def _mdgd(prob: SyncProblem, model: torch.nn.Module | None = None, refine: bool | None = None,
           drop_conf: Sequence[str] = (), threads: int = 1, polish: int = 0,
-          rot_refine_iters: int | None = None) -> SyncOutput:
+          rot_refine_iters: int | None = None, weight_floor: float | None = None) -> SyncOutput:
     """MotionSyncNet on one component. ``model``: a MotionSyncNet (default: the shipped one). ``refine``: override
     the model's least-squares translation refinement (``False``: the coarse translation head).
-    ``rot_refine_iters``: override the model's rotation-refinement steps (``0``: the rotation head). ``drop_conf``:
+    ``rot_refine_iters``: override the model's rotation-refinement steps (``0``: the rotation head).
+    ``weight_floor``: override the model's edge-weight floor. ``drop_conf``:
     ``edge_conf`` columns to zero (``"icr"``, ``"ipr"``, ``"overlap"``). ``threads``: torch threads while it runs.
     ``polish``: IRLS rounds of a classical polish from the network's poses and edge weights (0 = off, the paper's
     method; see :func:`_polish`). The returned ``weight`` is the network's edge weight ``(E,)``."""
     net = default_sync_model() if model is None else model
     g = component_graph(prob, drop_conf)
-    P, w = _run(net, g, {"refine": refine, "rot_refine_iters": rot_refine_iters}, threads)
+    P, w = _run(net, g, {"refine": refine, "rot_refine_iters": rot_refine_iters, "weight_floor": weight_floor},
+                threads)
     if polish > 0:
         P = _polish(prob, P, w, int(polish))
     return SyncOutput(P, weight=w, info={"scale": float(g.scale), "root": int(g.root)})
@@ -187,7 +190,7 @@ def _mdgd(prob: SyncProblem, model: torch.nn.Module | None = None, refine: bool 
 
 def learned_synchronize(graph, model: torch.nn.Module | None = None, *, refine: bool | None = None,
                         drop_conf: Sequence[str] = (), threads: int = 1, polish: int = 0,
-                        rot_refine_iters: int | None = None) -> Tensor:
+                        rot_refine_iters: int | None = None, weight_floor: float | None = None) -> Tensor:
     """Scan->world poses ``(N, 4, 4)`` float64 of ``graph`` by the learned synchroniser (method ``"mdgd"``).
 
     Each connected component is solved separately and gauged like the classical methods (``graph.root`` or the
@@ -199,4 +202,5 @@ def learned_synchronize(graph, model: torch.nn.Module | None = None, *, refine: 
         FormatError: ``model`` is ``None`` and no shipped weights exist.
     """
     return synchronize_components(graph, "mdgd", model=model, refine=refine, drop_conf=tuple(drop_conf),
-                                  threads=threads, polish=polish, rot_refine_iters=rot_refine_iters).poses
+                                  threads=threads, polish=polish, rot_refine_iters=rot_refine_iters,
+                                  weight_floor=weight_floor).poses

@@ -214,3 +214,17 @@ def test_translation_weight_head_feeds_only_the_translation_refinement(pose_grap
         same = refine_translations(out.rot, out.trans_coarse, g.edge_index, t_meas, out.edge_weight)
         gap = float((out.trans - same).abs().max())
         assert (gap > 1e-4) if trans_weight else (gap < 1e-4)
+
+
+def test_weight_floor_bounds_the_edge_weights(pose_graph_factory):
+    """floor + (1 - floor) * sigmoid: no weight below the floor; 0 is the paper's sigmoid."""
+    g = pose_graph_factory(8, 3, seed=12)
+    net = small_net(rot_refine_iters=2, refine_inputs="measured").eval()
+    with torch.no_grad():
+        w0 = net(g).edge_weight
+        net.weight_floor = 0.1
+        w1 = net(g).edge_weight
+    assert float(w1.min()) >= 0.1
+    torch.testing.assert_close(w1, 0.1 + 0.9 * w0)  # without residual feedback the confidences do not change
+    with pytest.raises(ValueError, match="weight_floor"):
+        small_net(weight_floor=1.0)
