@@ -64,10 +64,10 @@ class Recipe:
     init_noise_deg: float = 0.0  # perturb the spanning-tree init in training so that copying it is not optimal
     hard_scans: float = 0.0  # share of training graphs with consistently failing scans (augment.inject_hard_scans)
     verified: float = 0.0  # share of training graphs without the failed registrations (augment.drop_failures)
-    # MotionSyncNet options (docs/training.md): the weighted rotation refinement on the measured relative poses and
-    # the residual feedback between rounds; {} is the paper's network.
+    # MotionSyncNet options (docs/training.md): the weighted rotation refinement on the measured relative poses,
+    # the residual feedback between rounds and the edge-weight floor; {} is the paper's network.
     sync_net: dict = field(default_factory=lambda: {"rot_refine_iters": 3, "refine_inputs": "measured",
-                                                    "residual_feedback": True})
+                                                    "residual_feedback": True, "weight_floor": 1e-6})
     val_graphs_per_scene: int = 3
     workers: int = 2
     seed: int = 0
