@@ -350,25 +350,3 @@ def test_hard_scans_fail_consistently_with_real_failure_confidences():
         assert out.icr[k, j] == out.icr[j, k] == 0.01
     ds = PoseGraphDataset([c], repeats=4, hard_scans=1.0, seed=1)
     assert ds.failures.shape == (0, 3) and ds.get(0).num_nodes > 0  # no failures known: items stay clean
-
-
-def test_verified_graphs_have_no_failed_registration():
-    """drop_failures: the failed pairs are unregistered and unscored; the dataset option builds graphs without
-    them."""
-    from mdgd_pyg.train.augment import drop_failures, pair_failures
-
-    c = fake_cache(10, seed=13)
-    for a, b in ((0, 1), (2, 5)):
-        c.rel_pose[a, b] = np.asarray(make_se3(random_rotation(1, torch.Generator().manual_seed(a)),
-                                               torch.zeros(1, 3, dtype=torch.float64)))[0]
-        c.rel_pose[b, a] = np.linalg.inv(c.rel_pose[a, b])
-    bad = pair_failures(c)
-    assert {tuple(x) for x in np.argwhere(bad)} == {(0, 1), (1, 0), (2, 5), (5, 2)}
-    clean, s = drop_failures(c, c.gt_overlap)
-    assert not (clean.ok & bad).any() and (s[bad] == 0).all() and c.ok[bad].all()
-    ds = PoseGraphDataset([c], scores=[c.gt_overlap], repeats=3, subsample=0.0, verified=1.0, seed=2)
-    for i in range(3):
-        gr = ds.get(i)
-        ids = gr.scan_ids.numpy()
-        s_, t_ = gr.edge_index.numpy()
-        assert not bad[ids[t_], ids[s_]].any()

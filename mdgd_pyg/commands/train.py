@@ -44,8 +44,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="stage 2: perturb the spanning-tree init of training graphs by this many degrees (default 0)")
     p.add_argument("--hard-scans", type=float, default=None,
                    help="stage 2: share of training graphs with a few consistently failing scans (default 0)")
-    p.add_argument("--verified", type=float, default=None,
-                   help="stage 2: share of training graphs built without the failed registrations (default 0)")
     p.add_argument("--rot-refine-iters", type=int, default=None,
                    help="Gauss-Newton steps of the network's weighted rotation refinement (full recipe: 3; 0 = the "
                         "paper's network)")
@@ -80,8 +78,6 @@ def recipe_from_args(args):
         over["init_noise_deg"] = args.init_noise_deg
     if args.hard_scans is not None:
         over["hard_scans"] = args.hard_scans
-    if args.verified is not None:
-        over["verified"] = args.verified
     if args.rot_refine_iters is not None:
         over["sync_net"] = {**r.sync_net, "rot_refine_iters": args.rot_refine_iters}
     if args.weight_floor is not None:

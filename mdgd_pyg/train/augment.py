@@ -30,7 +30,7 @@ from mdgd_pyg.errors import GraphError
 from mdgd_pyg.geometry import make_se3, random_rotation, se3_inverse
 
 __all__ = ["random_frame_changes", "repose", "noisy_overlap", "k_eff", "graph_from_cache", "failure_confidences",
-           "inject_hard_scans", "pair_failures", "drop_failures"]
+           "inject_hard_scans"]
 
 
 def random_frame_changes(n: int, extent: float, generator: torch.Generator | None = None,
@@ -62,28 +62,6 @@ def noisy_overlap(gt_overlap, sigma: float, generator: torch.Generator | None = 
     s = (o + z + z.T).clamp(0.01, 1.0)
     s.fill_diagonal_(0.0)
     return s
-
-
-def pair_failures(cache, max_deg: float = 15.0, max_voxels: float = 8.0) -> np.ndarray:
-    """``(N, N)`` bool: registered pairs whose estimate is more than ``max_deg`` or ``max_voxels`` voxels from GT
-    (the recipe's RR thresholds)."""
-    n = cache.n
-    gt = np.linalg.inv(cache.gt_pose)[:, None] @ cache.gt_pose[None, :]
-    D = np.linalg.inv(gt.reshape(-1, 4, 4)) @ cache.rel_pose.reshape(-1, 4, 4)
-    ang = np.degrees(np.arccos(np.clip((np.trace(D[:, :3, :3], axis1=1, axis2=2) - 1) / 2, -1, 1)))
-    far = np.linalg.norm(D[:, :3, 3], axis=-1) > max_voxels * cache.voxel_size
-    return cache.ok & ((ang > max_deg) | far).reshape(n, n)
-
-
-def drop_failures(cache, score: np.ndarray) -> tuple:
-    """``(cache, score)`` with the failed registrations (:func:`pair_failures`) marked as not registered and their
-    score zeroed, so that top-k picks verified partners instead: graphs like the semi-real benchmark's Pruned ones
-    (edges verified by an alignment residual), where an edge with a low overlap estimate is usually right."""
-    from dataclasses import replace
-
-    bad = pair_failures(cache)
-    s = np.where(bad, 0.0, np.asarray(score, dtype=np.float64))
-    return replace(cache, ok=cache.ok & ~bad), s
 
 
 def failure_confidences(caches, max_deg: float = 15.0) -> np.ndarray:

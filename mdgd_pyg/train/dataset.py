@@ -20,7 +20,6 @@ from torch_geometric.data import Dataset
 
 from mdgd_pyg.errors import GraphError
 from mdgd_pyg.train.augment import (
-    drop_failures,
     failure_confidences,
     graph_from_cache,
     inject_hard_scans,
@@ -79,15 +78,12 @@ class PoseGraphDataset(Dataset):
         init_noise_deg: see :func:`perturb_init` (0: off).
         hard_scans: probability that an item gets a few consistently failing scans
             (:func:`~mdgd_pyg.train.augment.inject_hard_scans`, with the caches' own failure confidences; 0: off).
-        verified: probability that an item is built without the scene's failed registrations
-            (:func:`~mdgd_pyg.train.augment.drop_failures`; 0: off). Applied before ``hard_scans``.
         seed: base seed; item ``idx`` uses ``seed * 1_000_003 + idx``.
     """
 
     def __init__(self, caches: Sequence, scores: Sequence | None = None, repeats: int = 100, k: int = 10,
                  trans_range: float = 0.5, overlap_noise: float = 0.1, subsample: float = 0.5, min_nodes: int = 4,
-                 repose: bool = True, init_noise_deg: float = 0.0, hard_scans: float = 0.0, verified: float = 0.0,
-                 seed: int = 0):
+                 repose: bool = True, init_noise_deg: float = 0.0, hard_scans: float = 0.0, seed: int = 0):
         super().__init__(None)
         if not caches:
             raise ValueError("PoseGraphDataset needs at least one scene cache")
@@ -98,7 +94,7 @@ class PoseGraphDataset(Dataset):
         self.overlap_noise, self.subsample, self.min_nodes = float(overlap_noise), float(subsample), int(min_nodes)
         self.repose, self.seed = bool(repose), int(seed)
         self.init_noise_deg = float(init_noise_deg)
-        self.hard_scans, self.verified = float(hard_scans), float(verified)
+        self.hard_scans = float(hard_scans)
         self.failures = failure_confidences(self.caches) if self.hard_scans > 0 else None
 
     def len(self) -> int:
@@ -107,10 +103,6 @@ class PoseGraphDataset(Dataset):
     def get(self, idx: int):
         c = self.caches[idx % len(self.caches)]
         g = torch.Generator().manual_seed(self.seed * 1_000_003 + int(idx))
-        learned = None if self.scores is None else self.scores[idx % len(self.caches)]
-        if self.verified > 0 and float(torch.rand((), generator=g)) < self.verified:
-            c, zeroed = drop_failures(c, c.gt_overlap if learned is None else learned)
-            learned = None if learned is None else zeroed  # GT-noise scores: the failures just lose their edges
         if self.hard_scans > 0 and float(torch.rand((), generator=g)) < self.hard_scans:
             c = inject_hard_scans(c, self.failures, g)
         for attempt in range(5):
@@ -118,8 +110,8 @@ class PoseGraphDataset(Dataset):
             if c.n > self.min_nodes and float(torch.rand((), generator=g)) < self.subsample:
                 m = int(torch.randint(self.min_nodes, c.n + 1, (), generator=g))
                 nodes = np.sort(torch.randperm(c.n, generator=g)[:m].numpy())
-            if learned is not None and attempt < 4:
-                score = learned
+            if self.scores is not None and attempt < 4:
+                score = self.scores[idx % len(self.caches)]
             else:  # also the fallback when the learned score leaves no usable component
                 score = noisy_overlap(c.gt_overlap, self.overlap_noise, g).numpy()
             A = random_frame_changes(len(nodes), c.extent, g, self.trans_range) if self.repose else None
