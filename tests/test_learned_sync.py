@@ -227,3 +227,18 @@ def test_polish_option_runs(net):
     P = learned_synchronize(pg, net, polish=5)
     check_rotations(P)
     assert not torch.allclose(P, learned_synchronize(pg, net))
+
+
+def test_weight_floor_override_is_applied_for_one_call(net):
+    """learned_synchronize(weight_floor=f) runs the network with that floor and restores the model's own."""
+    pg = scene_graph(n=9, noise=0.05, seed=4)
+    assert net.weight_floor == 0.0
+    P0 = learned_synchronize(pg, net)
+    P1 = learned_synchronize(pg, net, weight_floor=0.5)
+    assert net.weight_floor == 0.0
+    assert not torch.allclose(P0, P1, atol=1e-6)
+    net.weight_floor = 0.5
+    try:
+        assert torch.allclose(learned_synchronize(pg, net), P1)
+    finally:
+        net.weight_floor = 0.0
