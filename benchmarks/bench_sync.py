@@ -16,7 +16,11 @@ then averaged over scenes), and synchronisation time per scene. Add a method wit
 callable ``PoseGraph -> (N, 4, 4)`` scan->world poses); classical ones come from ``mdgd_pyg.sync.METHODS``.
 
 Run:  .venv/bin/python benchmarks/bench_sync.py [--methods eig-se3 rotavg hr-irls] [--graphs full sparse]
-          [--seed 0] [--scenes 2] [--out benchmarks/results/sync.md]
+          [--seed 0] [--scenes 2] [--threads 1] [--out benchmarks/results/sync.md]
+
+Threads: one torch thread and one BLAS thread by default. ``--threads N`` sets the torch threads (the learned
+``mdgd`` gets ``threads=N``); BLAS threads follow ``OMP_NUM_THREADS`` / ``OPENBLAS_NUM_THREADS`` /
+``MKL_NUM_THREADS`` from the environment (1 when unset), which must be set before the script starts.
 """
 
 from __future__ import annotations
@@ -59,6 +63,7 @@ PUBLISHED_3DMATCH = {
 
 BenchFn = Callable[[PoseGraph], torch.Tensor]
 BENCH_METHODS: dict[str, BenchFn] = {}
+TORCH_THREADS = 1  # --threads: passed to the learned method as threads=
 
 
 def add_method(name: str, fn: BenchFn) -> None:
@@ -87,7 +92,7 @@ def _sync_method(name: str, weighted: bool) -> BenchFn:
         g = graph.clone()
         if weighted:
             g.edge_weight = graph.prior_weight  # SGHR: w0 = s * #inliers / 100
-        return synchronize(g, name)
+        return synchronize(g, name, **({"threads": TORCH_THREADS} if name == "mdgd" else {}))
 
     return run
 
@@ -292,12 +297,16 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="write a markdown report (e.g. benchmarks/results/sync.md)")
     ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                     help="override a MeasurementParams field, e.g. --param consistent_outliers=0.6")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch intra-op threads, also given to mdgd (default 1; BLAS threads: see the docstring)")
     ap.add_argument("--verbose", action="store_true")
     args = ap.parse_args(argv)
+    global TORCH_THREADS
+    TORCH_THREADS = max(1, args.threads)
     if not DATA.is_dir():
         print(f"bench_sync: {DATA} not found (needs ../shared/data/3dmatch_benchmark_gt)", file=sys.stderr)
         return 1
-    torch.set_num_threads(1)
+    torch.set_num_threads(TORCH_THREADS)
     scenes = list_benchmark_scenes(DATA)
     if args.scenes:
         scenes = scenes[: args.scenes]
