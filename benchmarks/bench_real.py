@@ -173,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.only in (None, "bunny"):
         bn = load_bunny(DATA / "stanford_bunny")
         for seed in args.seeds:
-            P, t, res = run_mdgd(bn.paths, args.bunny_voxel, seed, viewpoint_origin=False)
+            P, t, res = run_mdgd(bn.paths, args.bunny_voxel, seed, viewpoint_origin=True)
             rows.append(("bunny", seed, f"mdgd (v={res.voxel_size:.3g})", bunny_metrics(P, bn.gt_poses), t))
             if not args.skip_open3d:
                 P, t = open3d_multiway(bn.paths, 0.003, seed)

@@ -40,7 +40,7 @@ from collections.abc import Callable, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -398,7 +398,7 @@ def register_scans(
     seed: int = 0,
     progress: bool = True,
     features: Sequence[Any] | None = None,
-    viewpoints: Sequence[np.ndarray | None] | None = None,
+    viewpoints: Sequence[np.ndarray | None] | Literal["origin"] | None = "origin",
     on_bad_input: str = "skip",
     icp: bool = True,
     min_inliers: int = MIN_INLIERS,
@@ -425,7 +425,12 @@ def register_scans(
         progress: show tqdm progress bars (stderr).
         features: precomputed :class:`~mdgd_pyg.frontend.descriptors.ScanFeatures` or ``.npz`` paths, one per
             input (then no FPFH is computed).
-        viewpoints: optional sensor origin per scan (in its frame) to orient normals toward.
+        viewpoints: where to orient each scan's normals toward before FPFH. ``"origin"`` (default): the origin of
+            the scan's own frame, where the sensor sits for scans in sensor coordinates (RGB-D fragments, laser
+            scans, the synthetic scans the networks were trained on). A sequence: one sensor position per scan in
+            its frame (``None`` entries: unoriented). ``None``: unoriented normals, whose arbitrary signs make FPFH
+            ambiguous (on a synthetic room with similar opposite walls, 180°-flipped matches then won every
+            cross-room pair; oriented, all 45 pairs were within 2°).
         on_bad_input: ``"skip"`` (warn and go on) or ``"raise"`` for unreadable / empty / non-finite scans.
         icp: refine each registered pair by point-to-plane ICP on the down-sampled clouds (FPFH features only).
         min_inliers: a registered pair enters the pose graph only with at least this many RANSAC inliers.
@@ -466,6 +471,10 @@ def register_scans(
     t_all = t0 = time.perf_counter()
 
     # 1. read ------------------------------------------------------------------------------------------------
+    if isinstance(viewpoints, str):
+        if viewpoints != "origin":
+            raise ValueError(f"viewpoints must be 'origin', None or one position per scan, got {viewpoints!r}")
+        viewpoints = [np.zeros(3)] * len(scans)
     for what, seq in (("names", names), ("features", features), ("viewpoints", viewpoints)):
         if seq is not None and len(seq) != len(scans):
             raise ValueError(f"{len(seq)} {what} for {len(scans)} scans; give one per scan")

@@ -22,6 +22,15 @@ def test_register_help_documents_exit_codes(capsys):
     assert "Exit code 0" in " ".join(out.split()) and "3:" in out
 
 
+def test_register_orients_normals_unless_told_not_to():
+    from mdgd_pyg.cli import build_parser
+
+    parse = build_parser().parse_args
+    assert parse(["register", "a.ply", "--out", "o"]).orient_normals is True
+    assert parse(["register", "a.ply", "--out", "o", "--orient-normals"]).orient_normals is True
+    assert parse(["register", "a.ply", "--out", "o", "--no-orient-normals"]).orient_normals is False
+
+
 def test_register_needs_out(tmp_path, capsys):
     assert run_cli(["register", str(tmp_path / "x.ply")]) == 2
     assert "--out" in capsys.readouterr().err
@@ -36,7 +45,7 @@ def test_register_folder_writes_all_outputs(tmp_path, capsys):
     (folder / "notes.md").write_text("not a scan: ignored when a folder is given")
     out = tmp_path / "result"
     code = run_cli(["register", str(folder), "--out", str(out), "--voxel-size", "0.05", "--max-keypoints", "1000",
-                    "--orient-normals", "--quiet", "--k", "2", "--graph", "sparse", "--sync", "hr-irls"])
+                    "--quiet", "--k", "2", "--graph", "sparse", "--sync", "hr-irls"])  # normals oriented by default
     cap = capsys.readouterr()
     assert code == 0, cap.err
     assert sorted(p.name for p in out.iterdir()) == sorted(OUTPUT_FILES)

@@ -256,6 +256,29 @@ def test_demo_scene_end_to_end():
     assert np.mean(te < 4 * scene.voxel_size) == 1.0, te
 
 
+def test_normals_face_each_scan_origin_by_default(boxes, box_result):
+    scans, _ = boxes
+    settings = {k: v for k, v in fast().items() if k != "viewpoints"}
+    r = register_scans(scans, **settings)  # viewpoints="origin" by default = explicit zeros (box_result)
+    assert np.allclose(r.poses, box_result.poses)
+    with pytest.raises(ValueError, match="viewpoints"):
+        register_scans(scans, viewpoints="camera", **settings)
+
+
+@pytest.mark.slow
+def test_default_settings_register_a_room_with_look_alike_walls():
+    """Synthetic room 424242 has similar furniture on opposite walls. With unoriented normals (viewpoints=None)
+    the 180-degree-flipped matches won every pair across the room and 53 % of the pairs came out wrong
+    (2026-12-16); the default orients normals toward each scan's origin, the sensor."""
+    from mdgd_pyg.synth import generate_scene
+
+    scene = generate_scene("room", 424242)
+    r = register_scans(scene.scans, progress=False)
+    assert r.placed.all()
+    re, te = relative_errors(r.poses, scene.gt_poses)
+    assert np.all(re < 2.0) and np.all(te < 5 * scene.voxel_size), (re, te)
+
+
 @pytest.mark.slow
 def test_three_kitchen_fragments():
     from mdgd_pyg.datasets import load_kitchen_fragments

@@ -42,9 +42,10 @@ def add_common_options(p: argparse.ArgumentParser) -> None:
                    help="overlap score used to choose pairs (default count: training-free)")
     p.add_argument("--max-keypoints", type=int, default=5000, help="keypoints per scan (default %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default %(default)s)")
-    p.add_argument("--orient-normals", action="store_true",
-                   help="orient normals toward each scan's origin (the sensor, e.g. RGB-D fragments); "
-                        "raises the inlier ratio when the scans are in sensor coordinates")
+    p.add_argument("--orient-normals", action=argparse.BooleanOptionalAction, default=True,
+                   help="orient normals toward each scan's origin, where the sensor sits for scans in sensor "
+                        "coordinates (default on; --no-orient-normals leaves their signs arbitrary, e.g. for "
+                        "clouds whose origin is not a viewpoint)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--no-figure", action="store_true", help="do not draw overview.png")
 
