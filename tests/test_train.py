@@ -155,6 +155,47 @@ def test_graph_from_cache_drops_failed_pairs_and_keeps_largest_component():
     assert torch.allclose(g3.rel_pose, relative_pose(g3.gt_pose[t], g3.gt_pose[s]), atol=1e-9)
 
 
+def test_graph_from_cache_edge_sets_all_and_inliers():
+    c = fake_cache(8, seed=3, noise_deg=4.0, failed=(0, 1))
+    # two gross outliers: pair (2, 5) rotated by 90 degrees, pair (3, 6) shifted by 20 voxels
+    from mdgd_pyg.geometry import so3_exp
+
+    for (a, b), T in (((2, 5), make_se3(so3_exp(torch.tensor([0.0, 0.0, np.pi / 2], dtype=torch.float64)),
+                                         torch.zeros(3, dtype=torch.float64)).numpy()),
+                      ((3, 6), make_se3(torch.eye(3, dtype=torch.float64),
+                                        torch.tensor([20 * c.voxel_size, 0.0, 0.0], dtype=torch.float64)).numpy())):
+        c.rel_pose[a, b] = c.rel_pose[a, b] @ T
+        c.rel_pose[b, a] = np.linalg.inv(c.rel_pose[a, b])
+    full = graph_from_cache(c, c.gt_overlap, k=2, edges="all")
+    assert full.num_nodes == 8 and full.num_edges == 8 * 7 - 2  # every ordered pair but the failed one
+    pairs = {(min(u, v), max(u, v)) for u, v in full.edge_index.t().tolist()}
+    assert (0, 1) not in pairs and {(2, 5), (3, 6)} <= pairs
+    clean = graph_from_cache(c, c.gt_overlap, k=2, edges="inliers")
+    pairs = {(min(u, v), max(u, v)) for u, v in clean.edge_index.t().tolist()}
+    assert clean.num_edges == 8 * 7 - 6 and not pairs & {(0, 1), (2, 5), (3, 6)}
+    ang = torch.rad2deg(geodesic_angle(clean.rel_pose[:, :3, :3], clean.gt_rel_pose()[:, :3, :3]))
+    assert float(ang.max()) <= 15.0
+    # the low-overlap pairs that top-k leaves out are in both
+    topk = graph_from_cache(c, c.gt_overlap, k=2)
+    assert float(clean.edge_conf[:, 0].min()) < float(topk.edge_conf[:, 0].min())
+    with pytest.raises(ValueError, match="edges"):
+        graph_from_cache(c, c.gt_overlap, edges="pruned")
+
+
+def test_dataset_edge_sets_draw_the_requested_graphs():
+    cs = [fake_cache(9, seed=6)]
+    base = PoseGraphDataset(cs, None, repeats=6, k=3, subsample=0.0, seed=1)
+    same = PoseGraphDataset(cs, None, repeats=6, k=3, subsample=0.0, seed=1, edge_sets=(1.0, 0.0, 0.0))
+    assert all(torch.equal(base[i].edge_index, same[i].edge_index) for i in range(6))  # default: no extra draw
+    dense = PoseGraphDataset(cs, None, repeats=6, k=3, subsample=0.0, seed=1, edge_sets=(0.0, 1.0, 0.0))
+    assert all(dense[i].num_edges == 9 * 8 for i in range(6))
+    mixed = PoseGraphDataset(cs, None, repeats=40, k=3, subsample=0.0, seed=1, edge_sets=(1.0, 1.0, 0.0))
+    counts = {mixed[i].num_edges for i in range(40)}
+    assert counts == {27, 72}
+    with pytest.raises(ValueError, match="edge_sets"):
+        PoseGraphDataset(cs, None, edge_sets=(1.0, 0.0))
+
+
 def test_dataset_items_are_deterministic_and_varied():
     cs = [fake_cache(9, seed=6), fake_cache(7, seed=7)]
     ds = PoseGraphDataset(cs, None, repeats=5, k=3, subsample=1.0, seed=1)
@@ -270,6 +311,11 @@ def test_command_recipe_overrides():
     assert r.sync.steps == 7 and r.seed == 3 and r.overlap.seed == 3 and r.name == "quick-custom"
     full = cmd.recipe_from_args(parser.parse_args(["train", "all"]))
     assert full.name == "full" and full.train_rooms + full.train_objects >= 40
+    assert full.edge_sets == (1.0, 0.0, 0.0)
+    mixed = cmd.recipe_from_args(parser.parse_args(["train", "sync", "--edge-sets", "0.5,0.25,0.25"]))
+    assert mixed.edge_sets == (0.5, 0.25, 0.25) and mixed.name == "full-custom"
+    with pytest.raises(SystemExit):
+        cmd.recipe_from_args(parser.parse_args(["train", "sync", "--edge-sets", "1,0"]))
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -44,6 +44,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="stage 2: perturb the spanning-tree init of training graphs by this many degrees (default 0)")
     p.add_argument("--hard-scans", type=float, default=None,
                    help="stage 2: share of training graphs with a few consistently failing scans (default 0)")
+    p.add_argument("--edge-sets", type=str, default=None, metavar="TOPK,ALL,INLIERS",
+                   help="stage 2: shares of training graphs built from the top-k pairs, all registered pairs and the "
+                        "GT-inlier pairs (default 1,0,0)")
     p.add_argument("--rot-refine-iters", type=int, default=None,
                    help="Gauss-Newton steps of the network's weighted rotation refinement (full recipe: 3; 0 = the "
                         "paper's network)")
@@ -78,6 +81,15 @@ def recipe_from_args(args):
         over["init_noise_deg"] = args.init_noise_deg
     if args.hard_scans is not None:
         over["hard_scans"] = args.hard_scans
+    if args.edge_sets is not None:
+        try:
+            shares = tuple(float(x) for x in args.edge_sets.split(","))
+        except ValueError:
+            shares = ()
+        if len(shares) != 3 or min(shares) < 0 or sum(shares) <= 0:
+            raise SystemExit(f"mdgd train: --edge-sets wants three non-negative shares like 0.5,0.25,0.25, got "
+                             f"{args.edge_sets!r}")
+        over["edge_sets"] = shares
     if args.rot_refine_iters is not None:
         over["sync_net"] = {**r.sync_net, "rot_refine_iters": args.rot_refine_iters}
     if args.weight_floor is not None:

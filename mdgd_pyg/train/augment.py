@@ -30,7 +30,9 @@ from mdgd_pyg.errors import GraphError
 from mdgd_pyg.geometry import make_se3, random_rotation, se3_inverse
 
 __all__ = ["random_frame_changes", "repose", "noisy_overlap", "k_eff", "graph_from_cache", "failure_confidences",
-           "inject_hard_scans"]
+           "inject_hard_scans", "pair_errors", "EDGE_SETS"]
+
+EDGE_SETS = ("topk", "all", "inliers")
 
 
 def random_frame_changes(n: int, extent: float, generator: torch.Generator | None = None,
@@ -143,8 +145,20 @@ def _largest_component(n: int, ei: np.ndarray) -> np.ndarray:
     return np.flatnonzero(lab == np.bincount(lab).argmax())
 
 
+def pair_errors(cache) -> tuple[np.ndarray, np.ndarray]:
+    """``(N, N)`` rotation (deg) and translation (voxels) error of every cached ``T_ij`` against GT (``inf`` for
+    pairs that were not registered and on the diagonal)."""
+    gt = np.linalg.inv(cache.gt_pose)[:, None] @ cache.gt_pose[None]  # (N, N, 4, 4) GT T_ij
+    R = np.einsum("...ki,...kj->...ij", gt[..., :3, :3], cache.rel_pose[..., :3, :3])
+    ang = np.degrees(np.arccos(np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1, 1)))
+    dt = np.linalg.norm(cache.rel_pose[..., :3, 3] - gt[..., :3, 3], axis=-1) / cache.voxel_size
+    bad = ~np.asarray(cache.ok, dtype=bool) | np.eye(cache.n, dtype=bool)
+    return np.where(bad, np.inf, ang), np.where(bad, np.inf, dt)
+
+
 def graph_from_cache(cache, score, k: int = 10, nodes=None, A: Tensor | None = None,
-                     min_nodes: int = 3) -> PoseGraph:
+                     min_nodes: int = 3, edges: str = "topk", max_deg: float = 15.0,
+                     max_vox: float = 10.0) -> PoseGraph:
     """One training/validation :class:`PoseGraph` of a scene cache (see the module docstring).
 
     Args:
@@ -154,11 +168,16 @@ def graph_from_cache(cache, score, k: int = 10, nodes=None, A: Tensor | None = N
         A: optional ``(n, 4, 4)`` frame changes for the used scans (:func:`random_frame_changes`); ``None`` keeps
             the scans as cached.
         min_nodes: raise :class:`~mdgd_pyg.errors.GraphError` when the largest component is smaller.
+        edges: ``"topk"`` (the pipeline's sparse graph), ``"all"`` (every registered pair, both directions: a
+            Full graph) or ``"inliers"`` (the registered pairs within ``max_deg`` and ``max_vox`` voxels of GT,
+            both directions: an outlier-free graph with low-overlap edges, like the benchmark's Pruned graphs).
 
     Returns:
         a float64 :class:`PoseGraph` with ``gt_pose``, ``gt_overlap (E,)``, ``scan_ids (N,)`` (indices into the
         cache) and ``voxel_size`` besides the attributes listed in the module docstring.
     """
+    if edges not in EDGE_SETS:
+        raise ValueError(f"edges must be one of {EDGE_SETS}, got {edges!r}")
     from mdgd_pyg.graph.construction import topk_edges, translation_scale
     from mdgd_pyg.graph.spanning_tree import attach_tree_init, spanning_tree_init
 
@@ -171,13 +190,20 @@ def graph_from_cache(cache, score, k: int = 10, nodes=None, A: Tensor | None = N
         rel, gt = repose(rel, gt, A)
     ok = cache.ok[sub]
     n = len(ids)
-    ei = topk_edges(S, k_eff(k, n)).numpy()
+    if edges == "topk":
+        ei = topk_edges(S, k_eff(k, n)).numpy()
+    else:
+        ei = np.stack(np.nonzero(~np.eye(n, dtype=bool)))  # every ordered pair
+        if edges == "inliers":
+            ang, dt = pair_errors(cache)
+            good = (ang[sub] <= max_deg) & (dt[sub] <= max_vox)
+            ei = ei[:, good[ei[1], ei[0]]]
     ei = ei[:, ok[ei[1], ei[0]]]  # edge s -> t needs the pair registered
     if ei.shape[1] == 0:
-        raise GraphError(f"{cache.name}: no registered pair among the top-k edges")
+        raise GraphError(f"{cache.name}: no registered pair among the {edges} edges")
     keep = _largest_component(n, ei)
     if len(keep) < min_nodes:
-        raise GraphError(f"{cache.name}: largest component of the top-k graph has {len(keep)} scans (< {min_nodes})")
+        raise GraphError(f"{cache.name}: largest component of the {edges} graph has {len(keep)} scans (< {min_nodes})")
     remap = np.full(n, -1)
     remap[keep] = np.arange(len(keep))
     ei = ei[:, remap[ei[0]] >= 0]

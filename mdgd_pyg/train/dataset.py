@@ -20,6 +20,7 @@ from torch_geometric.data import Dataset
 
 from mdgd_pyg.errors import GraphError
 from mdgd_pyg.train.augment import (
+    EDGE_SETS,
     failure_confidences,
     graph_from_cache,
     inject_hard_scans,
@@ -78,12 +79,16 @@ class PoseGraphDataset(Dataset):
         init_noise_deg: see :func:`perturb_init` (0: off).
         hard_scans: probability that an item gets a few consistently failing scans
             (:func:`~mdgd_pyg.train.augment.inject_hard_scans`, with the caches' own failure confidences; 0: off).
+        edge_sets: probabilities of the edge sets ``("topk", "all", "inliers")`` of
+            :func:`~mdgd_pyg.train.augment.graph_from_cache` per item (default ``(1, 0, 0)``: the pipeline's
+            top-k graphs only; then no extra random number is drawn, so items are as without the option).
         seed: base seed; item ``idx`` uses ``seed * 1_000_003 + idx``.
     """
 
     def __init__(self, caches: Sequence, scores: Sequence | None = None, repeats: int = 100, k: int = 10,
                  trans_range: float = 0.5, overlap_noise: float = 0.1, subsample: float = 0.5, min_nodes: int = 4,
-                 repose: bool = True, init_noise_deg: float = 0.0, hard_scans: float = 0.0, seed: int = 0):
+                 repose: bool = True, init_noise_deg: float = 0.0, hard_scans: float = 0.0,
+                 edge_sets: Sequence[float] = (1.0, 0.0, 0.0), seed: int = 0):
         super().__init__(None)
         if not caches:
             raise ValueError("PoseGraphDataset needs at least one scene cache")
@@ -96,6 +101,10 @@ class PoseGraphDataset(Dataset):
         self.init_noise_deg = float(init_noise_deg)
         self.hard_scans = float(hard_scans)
         self.failures = failure_confidences(self.caches) if self.hard_scans > 0 else None
+        p = np.asarray(edge_sets, dtype=np.float64)
+        if p.shape != (len(EDGE_SETS),) or (p < 0).any() or p.sum() <= 0:
+            raise ValueError(f"edge_sets: {len(EDGE_SETS)} non-negative probabilities for {EDGE_SETS}, got {edge_sets}")
+        self.edge_sets = p / p.sum()
 
     def len(self) -> int:
         return self.repeats * len(self.caches)
@@ -105,6 +114,10 @@ class PoseGraphDataset(Dataset):
         g = torch.Generator().manual_seed(self.seed * 1_000_003 + int(idx))
         if self.hard_scans > 0 and float(torch.rand((), generator=g)) < self.hard_scans:
             c = inject_hard_scans(c, self.failures, g)
+        edges = "topk"
+        if self.edge_sets[0] < 1.0:
+            u = float(torch.rand((), generator=g))
+            edges = EDGE_SETS[min(int(np.searchsorted(np.cumsum(self.edge_sets), u, side="right")), 2)]
         for attempt in range(5):
             nodes = np.arange(c.n)
             if c.n > self.min_nodes and float(torch.rand((), generator=g)) < self.subsample:
@@ -116,7 +129,7 @@ class PoseGraphDataset(Dataset):
                 score = noisy_overlap(c.gt_overlap, self.overlap_noise, g).numpy()
             A = random_frame_changes(len(nodes), c.extent, g, self.trans_range) if self.repose else None
             try:
-                graph = graph_from_cache(c, score, self.k, nodes=nodes, A=A)
+                graph = graph_from_cache(c, score, self.k, nodes=nodes, A=A, edges=edges)
             except GraphError:
                 continue
             return perturb_init(graph, self.init_noise_deg, g) if self.init_noise_deg > 0 else graph

@@ -63,6 +63,8 @@ class Recipe:
     subsample: float = 0.5
     init_noise_deg: float = 0.0  # perturb the spanning-tree init in training so that copying it is not optimal
     hard_scans: float = 0.0  # share of training graphs with consistently failing scans (augment.inject_hard_scans)
+    # Shares of training graphs built from the top-k / all registered / GT-inlier pairs (augment.graph_from_cache).
+    edge_sets: tuple[float, float, float] = (1.0, 0.0, 0.0)
     # MotionSyncNet options (docs/training.md): the weighted rotation refinement on the measured relative poses,
     # the residual feedback between rounds and the edge-weight floor; {} is the paper's network.
     sync_net: dict = field(default_factory=lambda: {"rot_refine_iters": 3, "refine_inputs": "measured",
@@ -276,7 +278,7 @@ def run_sync_stage(r: Recipe, overlap_model, train: Sequence[SceneCache], val: S
     scores = [predict_overlap(c.stats(), overlap_model) for c in train]
     ds = PoseGraphDataset(train, scores, repeats=r.repeats, k=r.k, trans_range=r.trans_range,
                           subsample=r.subsample, init_noise_deg=r.init_noise_deg, hard_scans=r.hard_scans,
-                          seed=r.seed)
+                          edge_sets=r.edge_sets, seed=r.seed)
     val_scores = [predict_overlap(c.stats(), overlap_model) for c in val]
     val_graphs = _val_graphs(val, val_scores, r, r.val_graphs_per_scene)
     torch.manual_seed(r.sync.seed)
