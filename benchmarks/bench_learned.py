@@ -319,7 +319,7 @@ class RealRuns:
 
             d = self.data(dataset)
             t0 = time.perf_counter()
-            P, times, res = bench_real.run_mdgd(d.paths, None, 0, viewpoint_origin=True,
+            P, times, res = bench_real.run_mdgd(d.paths, None, 0,
                                                 overlap=score, sync=sync)
             log(f"real: {dataset} / {config}: {time.perf_counter() - t0:.0f} s")
             self.runs[key] = (P, times, res, captured)

@@ -129,11 +129,11 @@ def bunny_metrics(poses: np.ndarray, gt: np.ndarray) -> dict[str, float]:
             "re_mean": float(np.nanmean(re)), "te_median": float(np.nanmedian(te)), "te_mean": float(np.nanmean(te))}
 
 
-def run_mdgd(paths, voxel, seed, viewpoint_origin: bool, **kw):
+def run_mdgd(paths, voxel, seed, **kw):
+    """``register_scans`` with the library defaults (normals toward each scan's origin) and ``kw``."""
     from mdgd_pyg.pipeline import register_scans
 
-    vps = [np.zeros(3)] * len(paths) if viewpoint_origin else None
-    res = register_scans(paths, voxel_size=voxel, seed=seed, progress=False, viewpoints=vps, **kw)
+    res = register_scans(paths, voxel_size=voxel, seed=seed, progress=False, **kw)
     P = res.poses.copy()
     P[~res.placed] = np.nan
     times = dict(res.times)
@@ -165,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
         kf = load_kitchen_fragments(DATA / "3dmatch_redkitchen_frag0-5")
         logs = kitchen_logs()
         for seed in args.seeds:
-            P, t, res = run_mdgd(kf.paths, args.kitchen_voxel, seed, viewpoint_origin=True)
+            P, t, res = run_mdgd(kf.paths, args.kitchen_voxel, seed)
             rows.append(("kitchen", seed, f"mdgd (v={res.voxel_size:.3g})", kitchen_metrics(P, kf.gt_poses, logs), t))
             if not args.skip_open3d:
                 P, t = open3d_multiway(kf.paths, 0.05, seed)
@@ -173,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.only in (None, "bunny"):
         bn = load_bunny(DATA / "stanford_bunny")
         for seed in args.seeds:
-            P, t, res = run_mdgd(bn.paths, args.bunny_voxel, seed, viewpoint_origin=True)
+            P, t, res = run_mdgd(bn.paths, args.bunny_voxel, seed)
             rows.append(("bunny", seed, f"mdgd (v={res.voxel_size:.3g})", bunny_metrics(P, bn.gt_poses), t))
             if not args.skip_open3d:
                 P, t = open3d_multiway(bn.paths, 0.003, seed)

@@ -18,8 +18,6 @@ import sys
 import warnings
 from pathlib import Path
 
-import numpy as np
-
 EXIT_OK, EXIT_FATAL, EXIT_PARTIAL = 0, 2, 3
 
 EPILOG = """bad input: unreadable/empty/non-finite files are skipped with a warning; scans that overlap nothing are
@@ -86,7 +84,8 @@ def emit_warnings(caught, command: str, seen: set[str]) -> None:
 
 
 def run_pipeline(inputs, args, command: str, **kwargs):
-    """``register_scans`` + ``write_report`` with warnings printed as single lines; returns (result, files)."""
+    """``register_scans`` + ``write_report`` with warnings printed as single lines; returns (result, files).
+    Normals face each scan's origin unless ``args.orient_normals`` is false."""
     from mdgd_pyg.pipeline import register_scans
     from mdgd_pyg.report import write_report
 
@@ -96,7 +95,8 @@ def run_pipeline(inputs, args, command: str, **kwargs):
         try:
             result = register_scans(
                 inputs, voxel_size=args.voxel_size, max_keypoints=args.max_keypoints, k=args.k, graph=args.graph,
-                sync=args.sync, overlap=args.overlap, seed=args.seed, progress=not args.quiet, **kwargs,
+                sync=args.sync, overlap=args.overlap, seed=args.seed, progress=not args.quiet,
+                viewpoints="origin" if args.orient_normals else None, **kwargs,
             )  # fmt: skip
             files = write_report(result, args.out, figure=not args.no_figure)
         finally:
@@ -125,8 +125,7 @@ def run(args) -> int:
     if not inputs:
         print("mdgd register: error: no scan files found in " + ", ".join(map(str, args.scans)), file=sys.stderr)
         return EXIT_FATAL
-    vps = [np.zeros(3)] * len(inputs) if args.orient_normals else None
-    result, files = run_pipeline(inputs, args, "register", viewpoints=vps)
+    result, files = run_pipeline(inputs, args, "register")
     print_summary(result, files, args.out)
     lost = any(reason != "duplicate" for _, reason in result.skipped)  # a repeated file loses nothing
     return EXIT_PARTIAL if lost or not result.placed.all() else EXIT_OK

@@ -73,13 +73,10 @@ def failure_confidences(caches, max_deg: float = 15.0) -> np.ndarray:
     rows = []
     for c in caches:
         i, j = np.triu_indices(c.n, k=1)
-        keep = c.ok[i, j]
-        i, j = i[keep], j[keep]
-        gt = np.linalg.inv(c.gt_pose[i]) @ c.gt_pose[j]
-        R = np.einsum("pki,pkj->pij", gt[:, :3, :3], c.rel_pose[i, j][:, :3, :3])
-        ang = np.degrees(np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1, 1)))
-        bad = ang > max_deg
-        rows.append(np.stack((c.icr[i, j][bad], c.ipr[i, j][bad], c.n_inliers[i, j][bad].astype(np.float64)), 1))
+        ang = pair_errors(c)[0][i, j]  # inf where the pair was not registered
+        bad = np.isfinite(ang) & (ang > max_deg)
+        i, j = i[bad], j[bad]
+        rows.append(np.stack((c.icr[i, j], c.ipr[i, j], c.n_inliers[i, j].astype(np.float64)), 1))
     return np.concatenate(rows) if rows else np.zeros((0, 3))
 
 
