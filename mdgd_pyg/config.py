@@ -10,9 +10,10 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
-__all__ = ["PipelineConfig", "GRAPH_MODES", "MIN_INLIERS", "MIN_POINTS", "AUTO_ALL_PAIRS"]
+__all__ = ["PipelineConfig", "GRAPH_MODES", "FINE_MODES", "MIN_INLIERS", "MIN_POINTS", "AUTO_ALL_PAIRS"]
 
 GRAPH_MODES = ("sparse", "full", "pruned")
+FINE_MODES = ("off", "pairwise", "joint")
 MIN_INLIERS = 10  # RANSAC reports success from 3 inliers; chance alignments of FPFH matches reach ~5-8
 MIN_POINTS = 10  # fewer points cannot give normals, FPFH or a pose
 AUTO_ALL_PAIRS = 60  # candidates="auto": every pair is matched up to this many scans (3k = 30 candidates prune few)
@@ -41,9 +42,12 @@ class PipelineConfig:
         min_inliers: a registered pair enters the pose graph only with at least this many RANSAC inliers.
         bridge: sparse graph only: when the registered pairs leave the scans in several groups, also try the
             best-scoring pairs between groups (at most ``k_eff`` per group and round).
-        refine: rounds of pose-graph refinement (ICP of every used pair from the synchronised poses, then
-            synchronise again); 0 switches it off.
-        refine_voxels: the refinement's ICP correspondence distance, in voxels.
+        fine: the last stage, from the synchronised poses: ``"joint"`` (default; every overlapping pair, not only
+            the graph's, at finer and finer resolution, all poses optimised together on a robust point-to-plane
+            objective, :mod:`mdgd_pyg.fine`), ``"pairwise"`` (``refine`` rounds of ICP of the used pairs, then
+            synchronise again) or ``"off"``.
+        refine: rounds of the pairwise refinement (``fine="pairwise"``); 0 switches it off.
+        refine_voxels: the pairwise refinement's ICP correspondence distance, in voxels.
         ransac_iterations, ransac_confidence: RANSAC's stopping rule.
         prune_voxels, prune_range_voxels: the Pruned rule (LMPR's 5 cm of 20 cm at 2.5 cm voxels, scaled to the
             voxel size; docs/method.md §12.2).
@@ -71,6 +75,7 @@ class PipelineConfig:
     icp: bool = True
     min_inliers: int = MIN_INLIERS
     bridge: bool = True
+    fine: str = "pairwise"
     refine: int = 1
     refine_voxels: float = 1.0
     ransac_iterations: int = 50000
@@ -85,6 +90,8 @@ class PipelineConfig:
     def __post_init__(self) -> None:
         if self.graph not in GRAPH_MODES:
             raise ValueError(f"graph must be one of {GRAPH_MODES}, got {self.graph!r}")
+        if self.fine not in FINE_MODES:
+            raise ValueError(f"fine must be one of {FINE_MODES}, got {self.fine!r}")
         if self.on_bad_input not in ("skip", "raise"):
             raise ValueError(f"on_bad_input must be 'skip' or 'raise', got {self.on_bad_input!r}")
         if not (callable(self.overlap) or self.overlap in ("count", "learned")):

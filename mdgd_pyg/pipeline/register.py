@@ -214,7 +214,7 @@ def register_scans(
         graph = stages.pose_graph(n, used, transforms, registered, score, conf_score, voxel, config)
     with times("sync"):
         poses = stages.synchronise(graph, config)
-    if config.refine > 0:
+    if config.fine == "pairwise" and config.refine > 0:
         with times("refine"):
             for _ in range(config.refine):
                 refined = stages.refine_pairs(feats, used, poses, voxel, config, executor)
