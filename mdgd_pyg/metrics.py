@@ -11,6 +11,8 @@ follow the library convention ``T_ij = P_i^{-1} P_j`` (maps scan *j* into scan *
 * :func:`relative_errors` + :func:`ecdf_summary` -- ScanNet-style rotation / translation errors of relative
   poses.
 * :func:`absolute_errors` -- per-node errors after removing the global SE(3) gauge (:func:`align_gauge`).
+* :func:`crispness` -- point-to-plane agreement of overlapping scans in the merged cloud (median / 90th
+  percentile), the number a user judges a merged cloud by.
 * :func:`rotation_errors_aligned` -- rotation-averaging errors after the field's robust alignment to GT
   (Chatterjee-Govindu's componentwise-median alignment or a geodesic L1 mean; docs/method.md §11.12).
 
@@ -49,6 +51,8 @@ __all__ = [
     "align_gauge",
     "absolute_errors",
     "rotation_errors_aligned",
+    "Crispness",
+    "crispness",
 ]
 
 
@@ -424,3 +428,89 @@ def rotation_errors_aligned(pred_rot, gt_rot, align: str = "cg-median", anchors:
     else:
         raise ValueError(f"rotation_errors_aligned: align must be 'cg-median' or 'l1', got {align!r}")
     return out
+
+
+@dataclass(frozen=True)
+class Crispness:
+    """How well overlapping scans agree in a merged cloud (:func:`crispness`).
+
+    Attributes:
+        median, p90: median and 90th percentile of the point-to-plane distances (scan units) of the points that
+            have a point of another scan within ``max_distance``; ``nan`` when no point has one.
+        n_points: how many points those are. coverage: their fraction of all points.
+        max_distance: the neighbour radius used.
+        per_point: one ``(K_i,)`` array per scan: each point's distance to the nearest other scan's tangent plane
+            (``nan``: no other scan within ``max_distance``), e.g. to colour a merged cloud by residual.
+    """
+
+    median: float
+    p90: float
+    n_points: int
+    coverage: float
+    max_distance: float
+    per_point: list = None
+
+    def as_dict(self) -> dict[str, float]:
+        return {"median": self.median, "p90": self.p90, "n_points": self.n_points, "coverage": self.coverage,
+                "max_distance": self.max_distance}
+
+
+def _world_boxes(points: Sequence[np.ndarray], poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    lo, hi = [], []
+    for p, P in zip(points, poses, strict=True):
+        w = np.asarray(p, dtype=np.float64) @ P[:3, :3].T + P[:3, 3]
+        lo.append(w.min(0) if len(w) else np.full(3, np.inf))
+        hi.append(w.max(0) if len(w) else np.full(3, -np.inf))
+    return np.array(lo), np.array(hi)
+
+
+def crispness(points: Sequence[np.ndarray], normals: Sequence[np.ndarray], poses, max_distance: float,
+              use: Sequence[bool] | np.ndarray | None = None) -> Crispness:
+    """Point-to-plane agreement of overlapping scans placed by ``poses`` (a wall seen by two scans should be one
+    surface): for every point of scan ``i``, the distance ``|n_y . (x - y)|`` to the nearest point ``y`` of any
+    other scan within ``max_distance`` (``n_y`` that scan's normal at ``y``).
+
+    Args:
+        points, normals: ``N`` arrays ``(K_i, 3)`` in each scan's own frame (evaluate at the data's own spacing:
+            the distances cannot resolve less than about the spacing's noise).
+        poses: ``(N, 4, 4)`` scan->world.
+        max_distance: neighbour radius in scan units: pick it larger than the misalignment you want to see (a
+            wall doubled 1 cm apart is invisible at a 5 mm radius), e.g. the registration voxel.
+        use: ``(N,)`` bool, the scans to include (default all), e.g. the placed ones of one group.
+
+    Returns:
+        :class:`Crispness`. Cost: one KD-tree per scan and one query per pair of scans whose world bounding boxes
+        (grown by ``max_distance``) intersect.
+    """
+    from scipy.spatial import cKDTree
+
+    P = _np_poses(poses, "poses")
+    n = len(points)
+    use = np.ones(n, dtype=bool) if use is None else np.asarray(use, dtype=bool)
+    world = [np.asarray(p, dtype=np.float64) @ P[i, :3, :3].T + P[i, :3, 3] for i, p in enumerate(points)]
+    wn = [np.asarray(q, dtype=np.float64) @ P[i, :3, :3].T for i, q in enumerate(normals)]
+    lo, hi = _world_boxes(points, P)
+    best = [np.full(len(w), np.inf) for w in world]
+    plane = [np.full(len(w), np.nan) for w in world]
+    trees: dict[int, object] = {}
+    for i in np.flatnonzero(use):
+        for j in np.flatnonzero(use):
+            if i == j or len(world[i]) == 0 or len(world[j]) == 0:
+                continue
+            if np.any(lo[i] > hi[j] + max_distance) or np.any(lo[j] > hi[i] + max_distance):
+                continue
+            if j not in trees:
+                trees[j] = cKDTree(world[j])
+            d, k = trees[j].query(world[i], k=1, distance_upper_bound=max_distance)
+            hit = np.isfinite(d) & (d < best[i])
+            if hit.any():
+                best[i][hit] = d[hit]
+                y, ny = world[j][k[hit]], wn[j][k[hit]]
+                plane[i][hit] = np.abs(np.einsum("ij,ij->i", world[i][hit] - y, ny))
+    per_point = [plane[i] if use[i] else np.full(len(world[i]), np.nan) for i in range(n)]
+    vals = np.concatenate([p[np.isfinite(p)] for p in per_point]) if n else np.zeros(0)
+    total = sum(len(world[i]) for i in np.flatnonzero(use))
+    if vals.size == 0:
+        return Crispness(float("nan"), float("nan"), 0, 0.0, float(max_distance), per_point)
+    return Crispness(float(np.median(vals)), float(np.percentile(vals, 90)), int(vals.size),
+                     float(vals.size / max(total, 1)), float(max_distance), per_point)

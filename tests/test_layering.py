@@ -15,7 +15,7 @@ FLOORS = {
     "errors": 0, "config": 0, "geometry": 0, "synth": 0, "executors": 0,
     "data": 1, "io": 1, "metrics": 1, "datasets": 1, "sim": 1,
     "frontend": 2,
-    "graph": 3,
+    "graph": 3, "fine": 3,
     "nn": 4,
     "weights": 5,
     "sync": 6,

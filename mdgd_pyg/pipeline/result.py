@@ -74,6 +74,10 @@ class RegistrationResult:
         config: the :class:`~mdgd_pyg.config.PipelineConfig` of the run.
         sources: ``N`` absolute paths of the scans' files (``None`` for arrays and clouds), for ``--resume``.
         cache_dir: the job cache's folder when the run used one.
+        fine: the joint fine stage's :class:`~mdgd_pyg.fine.FineResult` (``None`` with ``fine="off"`` or
+            ``"pairwise"``).
+        quality: ``{"crispness": {...}}`` (:meth:`mdgd_pyg.metrics.Crispness.as_dict` of the final poses) and, when
+            ground truth was given, ``"crispness_gt"``; empty when not computed.
     """
 
     names: list[str]
@@ -93,6 +97,8 @@ class RegistrationResult:
     config: Any = None
     sources: list[str | None] = field(default_factory=list)
     cache_dir: str | None = None
+    fine: Any = None
+    quality: dict = field(default_factory=dict)
 
     @property
     def num_scans(self) -> int:

@@ -1,0 +1,77 @@
+"""What the fine-registration stage returns: :class:`FineResult` and its :class:`FinePair` records."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["FinePair", "FineResult"]
+
+
+@dataclass(frozen=True)
+class FinePair:
+    """One overlapping pair ``i < j`` at the finest resolution.
+
+    ``overlap``: fraction of the smaller scan's points with a correspondence; ``n_corr``: correspondences;
+    ``before`` / ``after``: median point-to-plane distance (scan units) of the correspondences at the global and at
+    the fine poses; ``in_graph``: the pair was an edge of the synchronised pose graph.
+    """
+
+    i: int
+    j: int
+    overlap: float
+    n_corr: int
+    before: float
+    after: float
+    in_graph: bool = False
+
+    def as_dict(self) -> dict:
+        return {"i": self.i, "j": self.j, "overlap": self.overlap, "n_corr": self.n_corr, "before": self.before,
+                "after": self.after, "in_graph": self.in_graph}
+
+
+@dataclass
+class FineResult:
+    """The fine stage's output for ``N`` scans.
+
+    Attributes:
+        mode: ``"joint"``.
+        poses: ``(N, 4, 4)`` scan->world after the stage (the global pose where a scan was kept).
+        moved_deg, moved: ``(N,)`` how far each scan moved: rotation (degrees) and translation of its centroid
+            (scan units).
+        status: ``N`` strings: ``"refined"``, ``"root"`` (held: the gauge), ``"kept: no overlap at the fine
+            resolution"``, ``"not placed"``; a degenerate scan adds ``"; degenerate: ..."``.
+        pairs: :class:`FinePair` per overlapping pair at the finest scale.
+        scales: the resolutions used, coarse to fine (scan units).
+        iterations: accepted Gauss-Newton steps; rejected: steps refused because they raised the cost.
+        points, normals: ``N`` arrays ``(K_i, 3)`` float32 at the finest scale, in each scan's frame.
+        residual: ``N`` arrays ``(K_i,)``: each point's distance to the nearest other scan's tangent plane at the
+            fine poses (``nan``: no other scan near), see :func:`mdgd_pyg.metrics.crispness`.
+        crispness_before, crispness_after: :meth:`mdgd_pyg.metrics.Crispness.as_dict` at the global and fine poses.
+        notes: one line per scan left at its global pose or degenerate.
+    """
+
+    mode: str
+    poses: np.ndarray
+    moved_deg: np.ndarray
+    moved: np.ndarray
+    status: list[str]
+    pairs: list[FinePair]
+    scales: tuple[float, ...]
+    iterations: int = 0
+    rejected: int = 0
+    points: list = field(default_factory=list, repr=False)
+    normals: list = field(default_factory=list, repr=False)
+    residual: list = field(default_factory=list, repr=False)
+    crispness_before: dict = field(default_factory=dict)
+    crispness_after: dict = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+
+    def summary(self) -> dict:
+        """Plain values for ``report.json`` (no clouds)."""
+        return {"mode": self.mode, "scales": list(self.scales), "iterations": self.iterations,
+                "rejected": self.rejected, "moved_deg": np.asarray(self.moved_deg).tolist(),
+                "moved": np.asarray(self.moved).tolist(), "status": list(self.status),
+                "pairs": [p.as_dict() for p in self.pairs], "crispness_before": self.crispness_before,
+                "crispness_after": self.crispness_after, "notes": list(self.notes)}
