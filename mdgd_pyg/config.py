@@ -75,7 +75,7 @@ class PipelineConfig:
     icp: bool = True
     min_inliers: int = MIN_INLIERS
     bridge: bool = True
-    fine: str = "pairwise"
+    fine: str = "joint"
     refine: int = 1
     refine_voxels: float = 1.0
     ransac_iterations: int = 50000

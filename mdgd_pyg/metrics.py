@@ -53,6 +53,8 @@ __all__ = [
     "rotation_errors_aligned",
     "Crispness",
     "crispness",
+    "local_normals",
+    "LazyNormals",
 ]
 
 
@@ -440,7 +442,9 @@ class Crispness:
         n_points: how many points those are. coverage: their fraction of all points.
         max_distance: the neighbour radius used.
         per_point: one ``(K_i,)`` array per scan: each point's distance to the nearest other scan's tangent plane
-            (``nan``: no other scan within ``max_distance``), e.g. to colour a merged cloud by residual.
+            (``nan``: no other scan within ``max_distance``, or not measured), e.g. to colour a merged cloud by
+            residual.
+        queried: one index array per scan: the points that were measured (all, unless ``max_queries``).
     """
 
     median: float
@@ -449,10 +453,50 @@ class Crispness:
     coverage: float
     max_distance: float
     per_point: list = None
+    queried: list = None
 
     def as_dict(self) -> dict[str, float]:
         return {"median": self.median, "p90": self.p90, "n_points": self.n_points, "coverage": self.coverage,
                 "max_distance": self.max_distance}
+
+
+def local_normals(tree, points: np.ndarray, idx: np.ndarray, k: int = 10) -> np.ndarray:
+    """Unit normals ``(len(idx), 3)`` of ``points[idx]`` by PCA of their ``k`` nearest neighbours in ``points``
+    (``tree``: a ``scipy.spatial.cKDTree`` of ``points``); signs arbitrary. For when only some points need one."""
+    idx = np.asarray(idx, dtype=np.int64)
+    if idx.size == 0:
+        return np.zeros((0, 3))
+    _, nb = tree.query(points[idx], k=min(k, len(points)))
+    q = points[nb.reshape(len(idx), -1)]
+    q = q - q.mean(1, keepdims=True)
+    _, vec = np.linalg.eigh(np.einsum("nki,nkj->nij", q, q))
+    return vec[:, :, 0]
+
+
+class LazyNormals:
+    """Normals of one cloud's points ``(K, 3)`` (``tree``: its ``cKDTree``), each estimated by
+    :func:`local_normals` the first time it is asked for: ``normals[idx]``."""
+
+    def __init__(self, tree, points: np.ndarray):
+        self.tree, self.points = tree, points
+        self.values = np.zeros((len(points), 3))
+        self.done = np.zeros(len(points), dtype=bool)
+
+    def __getitem__(self, idx: np.ndarray) -> np.ndarray:
+        todo = np.unique(idx[~self.done[idx]])
+        if todo.size:
+            self.values[todo] = local_normals(self.tree, self.points, todo)
+            self.done[todo] = True
+        return self.values[idx]
+
+
+def _tree_and_normals(cache: dict, j: int, points: np.ndarray, normals: np.ndarray | None):
+    if j not in cache:
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(points)
+        cache[j] = (tree, LazyNormals(tree, points) if normals is None else np.asarray(normals, dtype=np.float64))
+    return cache[j]
 
 
 def _world_boxes(points: Sequence[np.ndarray], poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -464,53 +508,65 @@ def _world_boxes(points: Sequence[np.ndarray], poses: np.ndarray) -> tuple[np.nd
     return np.array(lo), np.array(hi)
 
 
-def crispness(points: Sequence[np.ndarray], normals: Sequence[np.ndarray], poses, max_distance: float,
-              use: Sequence[bool] | np.ndarray | None = None) -> Crispness:
+def crispness(points: Sequence[np.ndarray], normals: Sequence[np.ndarray] | None, poses, max_distance: float,
+              use: Sequence[bool] | np.ndarray | None = None, max_queries: int | None = None,
+              seed: int = 0, cache: dict | None = None) -> Crispness:
     """Point-to-plane agreement of overlapping scans placed by ``poses`` (a wall seen by two scans should be one
     surface): for every point of scan ``i``, the distance ``|n_y . (x - y)|`` to the nearest point ``y`` of any
     other scan within ``max_distance`` (``n_y`` that scan's normal at ``y``).
 
     Args:
         points, normals: ``N`` arrays ``(K_i, 3)`` in each scan's own frame (evaluate at the data's own spacing:
-            the distances cannot resolve less than about the spacing's noise).
+            the distances cannot resolve less than about the spacing's noise). ``normals=None``: estimated where
+            needed (:func:`local_normals`).
+        cache: a dict to keep each scan's KD-tree and normals in (scan frame) between calls on the same points,
+            e.g. the same clouds at several sets of poses.
         poses: ``(N, 4, 4)`` scan->world.
         max_distance: neighbour radius in scan units: pick it larger than the misalignment you want to see (a
             wall doubled 1 cm apart is invisible at a 5 mm radius), e.g. the registration voxel.
         use: ``(N,)`` bool, the scans to include (default all), e.g. the placed ones of one group.
+        max_queries: measure at most this many points per scan (a seeded uniform sample; the others get ``nan`` in
+            ``per_point``); every point still serves as a neighbour.
 
     Returns:
-        :class:`Crispness`. Cost: one KD-tree per scan and one query per pair of scans whose world bounding boxes
-        (grown by ``max_distance``) intersect.
+        :class:`Crispness`. Cost: one KD-tree per scan (in its own frame, so ``cache`` can keep it) and one query
+        per ordered pair of scans whose world bounding boxes (grown by ``max_distance``) intersect.
     """
-    from scipy.spatial import cKDTree
-
     P = _np_poses(poses, "poses")
     n = len(points)
     use = np.ones(n, dtype=bool) if use is None else np.asarray(use, dtype=bool)
-    world = [np.asarray(p, dtype=np.float64) @ P[i, :3, :3].T + P[i, :3, 3] for i, p in enumerate(points)]
-    wn = [np.asarray(q, dtype=np.float64) @ P[i, :3, :3].T for i, q in enumerate(normals)]
-    lo, hi = _world_boxes(points, P)
-    best = [np.full(len(w), np.inf) for w in world]
-    plane = [np.full(len(w), np.nan) for w in world]
-    trees: dict[int, object] = {}
+    pts = [np.asarray(p, dtype=np.float64) for p in points]
+    lo, hi = _world_boxes(pts, P)
+    rng = np.random.default_rng(seed)
+    query = [np.arange(len(p)) if max_queries is None or len(p) <= max_queries
+             else np.sort(rng.choice(len(p), max_queries, replace=False)) for p in pts]
+    best = [np.full(len(q), np.inf) for q in query]
+    plane = [np.full(len(q), np.nan) for q in query]
+    cache = {} if cache is None else cache
     for i in np.flatnonzero(use):
+        xi = pts[i][query[i]]
         for j in np.flatnonzero(use):
-            if i == j or len(world[i]) == 0 or len(world[j]) == 0:
+            if i == j or len(pts[i]) == 0 or len(pts[j]) == 0:
                 continue
             if np.any(lo[i] > hi[j] + max_distance) or np.any(lo[j] > hi[i] + max_distance):
                 continue
-            if j not in trees:
-                trees[j] = cKDTree(world[j])
-            d, k = trees[j].query(world[i], k=1, distance_upper_bound=max_distance)
+            tree, nrm = _tree_and_normals(cache, j, pts[j], None if normals is None else normals[j])
+            T = np.linalg.solve(P[j], P[i])  # scan i into scan j: distances are the same in j's frame
+            x = xi @ T[:3, :3].T + T[:3, 3]
+            d, k = tree.query(x, k=1, distance_upper_bound=max_distance)
             hit = np.isfinite(d) & (d < best[i])
             if hit.any():
                 best[i][hit] = d[hit]
-                y, ny = world[j][k[hit]], wn[j][k[hit]]
-                plane[i][hit] = np.abs(np.einsum("ij,ij->i", world[i][hit] - y, ny))
-    per_point = [plane[i] if use[i] else np.full(len(world[i]), np.nan) for i in range(n)]
+                plane[i][hit] = np.abs(np.einsum("ij,ij->i", x[hit] - pts[j][k[hit]], nrm[k[hit]]))
+    per_point = []
+    for i in range(n):
+        full = np.full(len(pts[i]), np.nan)
+        if use[i]:
+            full[query[i]] = plane[i]
+        per_point.append(full)
     vals = np.concatenate([p[np.isfinite(p)] for p in per_point]) if n else np.zeros(0)
-    total = sum(len(world[i]) for i in np.flatnonzero(use))
+    total = sum(len(query[i]) for i in np.flatnonzero(use))
     if vals.size == 0:
-        return Crispness(float("nan"), float("nan"), 0, 0.0, float(max_distance), per_point)
+        return Crispness(float("nan"), float("nan"), 0, 0.0, float(max_distance), per_point, query)
     return Crispness(float(np.median(vals)), float(np.percentile(vals, 90)), int(vals.size),
-                     float(vals.size / max(total, 1)), float(max_distance), per_point)
+                     float(vals.size / max(total, 1)), float(max_distance), per_point, query)

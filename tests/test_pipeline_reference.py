@@ -34,7 +34,7 @@ def test_poses_match_the_pre_redesign_pipeline(case, one_thread, one_open3d_thre
     if case not in REFERENCE:
         pytest.skip(f"{case}: no recorded reference (its data was absent when recording)")
     ref = REFERENCE[case]
-    res = run_case(case, voxel_size=ref["voxel_size"])
+    res = run_case(case, voxel_size=ref["voxel_size"], fine="pairwise")  # the stage it was recorded with
     if res is None:
         pytest.skip(f"{case}: data absent (../shared/data)")
     assert res.placed.tolist() == ref["placed"]

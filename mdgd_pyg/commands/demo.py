@@ -65,7 +65,7 @@ def run(args) -> int:
     if args.voxel_size is None:
         args.voxel_size = scene.voxel_size
     names = [f"scan_{i:02d}" for i in range(scene.n_scans)]
-    result, files = run_pipeline(scene.scans, args, "demo", names=names)
+    result, files = run_pipeline(scene.scans, args, "demo", names=names, ground_truth=scene.gt_poses)
     acc = accuracy(result.poses, scene.gt_poses, result.placed, scene.voxel_size)
     print_summary(result, files, args.out)
     print(f"accuracy over all {int(acc.pop('pairs'))} scan pairs against the generated ground truth:")

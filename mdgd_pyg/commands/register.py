@@ -44,6 +44,10 @@ def add_common_options(p: argparse.ArgumentParser) -> None:
                         "eig-se3, spectral, gtsam")
     p.add_argument("--overlap", choices=("count", "learned"), default="count",
                    help="overlap score used to choose pairs (default count: training-free)")
+    p.add_argument("--fine", choices=("off", "pairwise", "joint"), default="joint",
+                   help="the last stage: joint (default: every overlapping pair, coarse to fine down to the data's "
+                        "own spacing, all poses optimised together), pairwise (ICP of the graph's pairs, then "
+                        "synchronise again) or off")
     p.add_argument("--max-keypoints", type=int, default=5000, help="keypoints per scan (default %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default %(default)s)")
     p.add_argument("--cache-dir", type=Path, default=None,
@@ -117,7 +121,7 @@ def run_pipeline(inputs, args, command: str, **kwargs):
         try:
             result = register_scans(
                 inputs, voxel_size=args.voxel_size, max_keypoints=args.max_keypoints, k=args.k, graph=args.graph,
-                sync=args.sync, overlap=args.overlap, seed=args.seed, progress=not args.quiet,
+                sync=args.sync, overlap=args.overlap, seed=args.seed, progress=not args.quiet, fine=args.fine,
                 viewpoints="origin" if args.orient_normals else None, executor=executor,
                 cache=getattr(args, "cache_dir", None), **kwargs,
             )  # fmt: skip
@@ -130,6 +134,8 @@ def run_pipeline(inputs, args, command: str, **kwargs):
 
 
 def print_summary(result, files, out: Path) -> None:
+    import numpy as np
+
     placed = int(result.placed.sum())
     used = sum(1 for p in result.pairs if p.chosen and p.flag == "")
     tried = sum(1 for p in result.pairs if p.T_ij is not None)
@@ -137,6 +143,17 @@ def print_summary(result, files, out: Path) -> None:
           f"{used} in the pose graph, {result.times['total']:.1f} s")
     stages = ", ".join(f"{k} {v:.2f}" for k, v in result.times.items() if k != "total")
     print(f"stage times (s): {stages}")
+    if result.fine is not None:
+        f = result.fine
+        refined = sum(st.startswith("refined") for st in f.status)
+        print(f"fine (joint): {refined} scans refined over {len(f.pairs)} overlapping pairs at "
+              f"{', '.join(f'{s:.3g}' for s in f.scales)}; moved by median {np.median(f.moved_deg):.2f} deg, "
+              f"{np.median(f.moved):.3g} units")
+    crisp = result.quality.get("crispness")
+    if crisp:
+        gt = result.quality.get("crispness_gt")
+        print(f"crispness (point-to-plane between overlapping scans): median {crisp['median']:.3g}, "
+              f"90% {crisp['p90']:.3g} units" + (f" (ground truth: {gt['median']:.3g}, {gt['p90']:.3g})" if gt else ""))
     if result.unplaced():
         print(f"not placed: {', '.join(result.unplaced())}")
     print(f"outputs in {out}/: {', '.join(sorted(files))}")

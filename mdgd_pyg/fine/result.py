@@ -45,10 +45,12 @@ class FineResult:
         pairs: :class:`FinePair` per overlapping pair at the finest scale.
         scales: the resolutions used, coarse to fine (scan units).
         iterations: accepted Gauss-Newton steps; rejected: steps refused because they raised the cost.
-        points, normals: ``N`` arrays ``(K_i, 3)`` float32 at the finest scale, in each scan's frame.
-        residual: ``N`` arrays ``(K_i,)``: each point's distance to the nearest other scan's tangent plane at the
-            fine poses (``nan``: no other scan near), see :func:`mdgd_pyg.metrics.crispness`.
-        crispness_before, crispness_after: :meth:`mdgd_pyg.metrics.Crispness.as_dict` at the global and fine poses.
+        points: ``N`` arrays ``(K_i, 3)`` float32: a uniform sample of each scan's points at the finest scale (up
+            to ``JointSettings.report_points``, none for scans outside the main group), in the scan's frame.
+        residual: ``N`` arrays ``(K_i,)``: each of those points' distance to the nearest other scan's tangent
+            plane at the fine poses (``nan``: no other scan near), see :func:`mdgd_pyg.metrics.crispness`.
+        crispness_before, crispness_after, crispness_gt: :meth:`mdgd_pyg.metrics.Crispness.as_dict` at the
+            global poses, the fine poses and the ground truth (empty unless given).
         notes: one line per scan left at its global pose or degenerate.
     """
 
@@ -62,10 +64,10 @@ class FineResult:
     iterations: int = 0
     rejected: int = 0
     points: list = field(default_factory=list, repr=False)
-    normals: list = field(default_factory=list, repr=False)
     residual: list = field(default_factory=list, repr=False)
     crispness_before: dict = field(default_factory=dict)
     crispness_after: dict = field(default_factory=dict)
+    crispness_gt: dict = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
 
     def summary(self) -> dict:
@@ -74,4 +76,5 @@ class FineResult:
                 "rejected": self.rejected, "moved_deg": np.asarray(self.moved_deg).tolist(),
                 "moved": np.asarray(self.moved).tolist(), "status": list(self.status),
                 "pairs": [p.as_dict() for p in self.pairs], "crispness_before": self.crispness_before,
-                "crispness_after": self.crispness_after, "notes": list(self.notes)}
+                "crispness_after": self.crispness_after, "crispness_gt": self.crispness_gt,
+                "notes": list(self.notes)}

@@ -14,7 +14,10 @@ r"""End-to-end multiview registration of a set of scans: :func:`register_scans`,
 7. **init**: the pose graph of the usable pairs and its maximum-spanning-tree initialiser.
 8. **sync**: motion synchronisation (``"mdgd"``, the shipped learned synchroniser, or any method of
    :func:`mdgd_pyg.sync.synchronize`).
-9. **refine**: ICP of the used pairs from the synchronised poses, then synchronise again (``refine`` rounds).
+9. **fine** (``fine="joint"``, the default; :mod:`mdgd_pyg.fine`): every overlapping pair, coarse to fine down to
+   the data's own spacing, all poses optimised together on a robust point-to-plane objective; or **refine**
+   (``fine="pairwise"``): ICP of the used pairs from the synchronised poses, then synchronise again (``refine``
+   rounds).
 
 A scan is *placed* when it belongs to a connected component of at least two scans; each component has its own
 world frame (its tree root; component 0 is the largest). docs/architecture.md draws the stages and what each
@@ -128,6 +131,14 @@ def _group_notes(names: Sequence[str], placed: np.ndarray, component: np.ndarray
     return notes
 
 
+def _ground_truth(gt, inputs) -> np.ndarray:
+    """The caller's ``(len(scans), 4, 4)`` ground truth, for the scans that were kept."""
+    gt = np.asarray(gt, dtype=np.float64)
+    if gt.ndim != 3 or gt.shape[1:] != (4, 4):
+        raise ValueError(f"ground_truth must be (N, 4, 4) scan->world poses, got shape {gt.shape}")
+    return gt[inputs.kept]
+
+
 def register_scans(
     scans: Sequence[Any],
     config: PipelineConfig | None = None,
@@ -137,6 +148,7 @@ def register_scans(
     viewpoints: Sequence[np.ndarray | None] | Literal["origin"] | None = "origin",
     executor: Any = None,
     cache: Any = None,
+    ground_truth: np.ndarray | None = None,
     **settings: Any,
 ) -> RegistrationResult:
     """Register scans into one frame (see the module docstring for the stages).
@@ -160,6 +172,8 @@ def register_scans(
         cache: a :class:`~mdgd_pyg.frontend.cache.JobCache` or a folder for one: features, matches and pairwise
             registrations computed by an earlier run with the same scans and settings are read back (a re-run, an
             interrupted run, or old scans plus new ones), with the same poses as computing them.
+        ground_truth: ``(len(scans), 4, 4)`` scan->world poses, one per input, when known: the result's
+            ``quality`` then also gives the merged cloud's crispness at them (``fine="joint"``).
         **settings: :class:`~mdgd_pyg.config.PipelineConfig` fields overriding ``config`` (``voxel_size=0.05``,
             ``graph="full"``, ``sync="hr-irls"``, ...).
 
@@ -183,7 +197,7 @@ def register_scans(
         if viewpoints != "origin":
             raise ValueError(f"viewpoints must be 'origin', None or one position per scan, got {viewpoints!r}")
         viewpoints = [np.zeros(3)] * len(scans)
-    _check(scans, config, names=names, features=features, viewpoints=viewpoints)
+    _check(scans, config, names=names, features=features, viewpoints=viewpoints, ground_truth=ground_truth)
     times, t_all = _StageTimes(), time.perf_counter()
     with times("read"):
         inputs = read_inputs(scans, names, config.on_bad_input)
@@ -226,6 +240,17 @@ def register_scans(
     component = stages.components(n, used)
     placed = np.bincount(component, minlength=n)[component] >= 2
     poses[~placed] = np.eye(4)
+    fine, quality = None, {}
+    if config.fine == "joint":
+        with times("fine"):
+            gt = None if ground_truth is None else _ground_truth(ground_truth, inputs)
+            fine = stages.fine_joint(inputs.points, poses, voxel, component, placed, inputs.names, used, config,
+                                     executor, gt)
+            poses = fine.poses
+            quality = {"crispness": fine.crispness_after}
+            if fine.crispness_gt:
+                quality["crispness_gt"] = fine.crispness_gt
+        _warn(fine.notes)
     times["total"] = time.perf_counter() - t_all
     group_notes = _group_notes(inputs.names, placed, component)
     _warn(group_notes)
@@ -235,8 +260,8 @@ def register_scans(
         edges=graph.edge_index.numpy().copy(), times=dict(times), graph=graph,
         points=[np.asarray(f.points if getattr(f, "points", None) is not None else f.keypoints) for f in feats],
         voxel_size=float(voxel), scale=float(graph.scale.item()), overlap=score, skipped=inputs.skipped,
-        warnings=[*inputs.notes, *notes, *group_notes], config=config,
+        warnings=[*inputs.notes, *notes, *group_notes, *(fine.notes if fine else [])], config=config,
         sources=[str(Path(scans[k]).expanduser().resolve()) if isinstance(scans[k], (str, Path)) else None
                  for k in inputs.kept],
-        cache_dir=None if cache is None else str(Path(cache.root).resolve()),
+        cache_dir=None if cache is None else str(Path(cache.root).resolve()), fine=fine, quality=quality,
     )  # fmt: skip

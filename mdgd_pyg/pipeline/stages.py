@@ -23,7 +23,8 @@ from mdgd_pyg.geometry import se3_inverse
 from mdgd_pyg.graph.construction import k_eff
 
 __all__ = ["NEEDS_OVERLAP_ESTIMATE", "candidate_pairs", "overlap_scores", "choose_pairs", "pair_flag",
-           "RegisteredPairs", "register_pairs", "components", "pose_graph", "synchronise", "refine_pairs"]
+           "RegisteredPairs", "register_pairs", "components", "pose_graph", "synchronise", "refine_pairs",
+           "fine_joint"]
 
 # Synchronisers whose edge_conf overlap column must be an overlap estimate (the OverlapNet's), not a ranking.
 NEEDS_OVERLAP_ESTIMATE = ("mdgd",)
@@ -212,3 +213,18 @@ def refine_pairs(features: Sequence[ScanFeatures], used: Sequence[Pair], poses: 
     items = [(features[i], features[j], se3_inverse(poses[i]) @ poses[j], config.refine_voxels * voxel_size,
               config.threads) for i, j in todo]
     return dict(zip(todo, map_jobs(icp_job, items, executor, config.progress, "refine"), strict=True))
+
+
+def fine_joint(points: Sequence[np.ndarray], poses: np.ndarray, voxel_size: float, component: np.ndarray,
+               placed: np.ndarray, names: Sequence[str], used: Sequence[Pair], config: PipelineConfig,
+               executor: Any = None, ground_truth: np.ndarray | None = None):
+    """The joint fine stage (:func:`mdgd_pyg.fine.stage.fine_registration`) on the scans' own ``points`` from the
+    synchronised ``poses``: a :class:`~mdgd_pyg.fine.FineResult`."""
+    import os
+
+    from mdgd_pyg.fine.joint import JointSettings
+    from mdgd_pyg.fine.stage import fine_registration
+
+    threads = config.threads if executor is not None else (config.feature_threads or os.cpu_count() or 1)
+    return fine_registration(points, poses, voxel_size, component, placed, names, set(used), executor, threads,
+                             JointSettings(seed=config.seed), progress=config.progress, ground_truth=ground_truth)

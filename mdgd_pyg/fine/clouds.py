@@ -1,0 +1,72 @@
+"""The fine stage's input: each scan's resolution pyramid (voxel-down-sampled points), from the scan's own
+own points, and the resolutions to use (docs/method.md §15.1).
+
+:func:`fine_scales` picks ``v, v/2, v/4, ...`` from the global stage's voxel ``v`` down to the data's own point
+spacing; :func:`pyramid_job` builds one scan's clouds at those resolutions. The job is a module-level function of
+arrays, so an executor can run it in another process.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["point_spacing", "fine_scales", "ScanPyramid", "pyramid_job"]
+
+SPACING_SAMPLE = 5000  # points whose nearest-neighbour distance estimates a scan's spacing
+
+
+def point_spacing(points: np.ndarray, seed: int = 0) -> float:
+    """The median nearest-neighbour distance of ``points (K, 3)`` (estimated on ``SPACING_SAMPLE`` of them)."""
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    sample = pts[rng.choice(len(pts), min(len(pts), SPACING_SAMPLE), replace=False)]
+    d, _ = cKDTree(pts, leafsize=64, balanced_tree=False, compact_nodes=False).query(sample, k=2)
+    return float(np.median(d[:, 1]))
+
+
+def fine_scales(voxel_size: float, spacing: float, levels: int = 4) -> tuple[float, ...]:
+    """``v, v/2, v/4, ...`` (at most ``levels``), the last one no finer than ``spacing`` (the data's own point
+    spacing: a finer voxel keeps every point and only costs time). ``spacing >= v`` gives ``(v,)``."""
+    out = [float(voxel_size)]
+    while len(out) < levels and out[-1] / 2 >= spacing:
+        out.append(out[-1] / 2)
+    if len(out) < levels and out[-1] > 1.5 * spacing:  # halving would go below the spacing: end at it
+        out.append(float(spacing))
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class ScanPyramid:
+    """One scan at the fine stage's resolutions: ``points[l]`` ``(K_l, 3)`` float32 in the scan's frame, coarse to
+    fine, at ``scales``; ``radius``: half the diagonal of its bounding box. Normals are estimated where correspondences land
+    (:class:`mdgd_pyg.metrics.LazyNormals`): a few thousand points per scan rather than all of them."""
+
+    points: tuple[np.ndarray, ...]
+    radius: float
+    scales: tuple[float, ...] = ()
+
+
+def pyramid_job(points: np.ndarray, scales: tuple[float, ...], max_points: int, threads: int = 1) -> ScanPyramid:
+    """Voxel-down-sample ``points (K, 3)`` at each of ``scales`` (Open3D); each level keeps at most
+    ``max_points`` points (evenly, by a coarser voxel grid where the voxel gives more: a thinned level keeps its
+    spacing uniform)."""
+    import open3d as o3d
+
+    from mdgd_pyg.frontend.jobs import limit_threads
+
+    pts = np.asarray(points, dtype=np.float64)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    out = []
+    with limit_threads(threads):
+        for s in scales:
+            down = cloud.voxel_down_sample(s)
+            k = len(down.points)
+            if k > max_points:  # area ~ count * s^2: one coarser grid reaches max_points
+                down = cloud.voxel_down_sample(s * np.sqrt(k / max_points) * 1.02)
+            out.append(np.asarray(down.points, dtype=np.float32))
+    lo, hi = pts.min(0), pts.max(0)
+    return ScanPyramid(tuple(out), float(np.linalg.norm(hi - lo) / 2), tuple(float(s) for s in scales))

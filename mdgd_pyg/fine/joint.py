@@ -1,0 +1,397 @@
+r"""Joint multiview fine registration: all poses optimised together on a robust point-to-plane objective over every
+overlapping pair, coarse to fine (docs/method.md §15).
+
+At each resolution ``s`` of :func:`~mdgd_pyg.fine.clouds.fine_scales` and each iteration:
+
+1. **pairs**: every two placed scans of one group whose world bounding boxes meet (grown by the correspondence
+   distance ``d = distance * s``), not only the pose graph's edges;
+2. **association**: a fixed, spatially even sample of each scan's points (about ``samples`` per scan at the coarse
+   levels, ``samples_fine`` at the finest: one random point per cell of a coarser grid) is mapped by the current
+   ``T_ab = P_a^{-1} P_b`` into the other scan and matched to its nearest point within ``d`` (both directions);
+   a pair with fewer than ``min_corr`` correspondences is left out;
+3. **one Levenberg-Marquardt step** on
+
+   .. math:: E(\{P_k\}) = \sum_{(a,b)} \sum_c \rho\big(n_a^\top (P_a^{-1} P_b q_c - p_c)\big), \qquad
+             \rho(r) = \frac{c^2}{2} \frac{r^2}{c^2 + r^2}
+
+   (Geman-McClure, ``c = kernel * s``), linearised in left perturbations ``P_k <- Exp(xi_k) P_k`` about the scene
+   centre, by iteratively reweighted Gauss-Newton with Marquardt damping. The gauge: each group's root (the scan
+   whose pose the synchroniser fixed) is held. A step that raises ``E`` (same correspondences) is rejected and
+   the damping raised; the level ends when the largest step is below ``tol * s``.
+
+Safeguards: a scan with no correspondence at a resolution keeps its pose there; a scan whose normal equations
+are degenerate along some directions (a plane: in-plane translations and the rotation about its normal; a line)
+has those directions held (a stiff prior on the step's components along the weak eigenvectors of its 6x6 block,
+rotations measured about the scan's centre and scaled by its radius); and the stage as a whole is undone if the
+finest-level objective at the result is higher than at the global poses.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from mdgd_pyg.fine.clouds import ScanPyramid
+from mdgd_pyg.fine.result import FinePair, FineResult
+
+__all__ = ["JointSettings", "joint_refine"]
+
+_DEBUG = False
+
+
+@dataclass(frozen=True)
+class JointSettings:
+    """Knobs of :func:`joint_refine` (lengths in voxels of the current level).
+
+    distance: correspondence distance. kernel: the Geman-McClure scale. samples, samples_fine: points per scan
+    matched into each overlapping scan at the coarse levels and at the finest (the result's accuracy is set there:
+    on a generated object 500 random points per scan left 0.05 deg median pair error, 2000 even ones 0.02). iterations: at most, per level. min_corr: correspondences for a pair to count.
+    tol, tol_coarse: the finest / the coarser levels' convergence threshold on the largest step (rotation times
+    scan radius, or translation): a coarse level only has to bring the next one into its basin.
+    degenerate: a direction of a scan's normal equations whose eigenvalue is below this fraction of the largest
+    is held. report_points: points per scan whose residual the result keeps (for the report's colouring).
+    """
+
+    distance: float = 2.0
+    kernel: float = 1.0
+    samples: int = 500
+    samples_fine: int = 2000
+    iterations: int = 8
+    min_corr: int = 30
+    tol: float = 0.02
+    tol_coarse: float = 0.1
+    degenerate: float = 1e-2
+    report_points: int = 1000
+    seed: int = 0
+
+
+def _exp_se3(xi: np.ndarray) -> np.ndarray:
+    """``(K, 6)`` ``(omega, v)`` to ``(K, 4, 4)``: ``[[Exp(omega), v], [0, 1]]`` (a first-order left update)."""
+    w = xi[:, :3]
+    th = np.linalg.norm(w, axis=1)[:, None, None]
+    K = np.zeros((len(xi), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+    small = th < 1e-8
+    a = np.where(small, 1.0, np.sin(th) / np.where(small, 1.0, th))
+    b = np.where(small, 0.5, (1 - np.cos(th)) / np.where(small, 1.0, th * th))
+    out = np.tile(np.eye(4), (len(xi), 1, 1))
+    out[:, :3, :3] = np.eye(3) + a * K + b * (K @ K)
+    out[:, :3, 3] = xi[:, 3:]
+    return out
+
+
+def _rho(r: np.ndarray, c: float) -> np.ndarray:
+    r2 = r * r
+    return 0.5 * c * c * r2 / (c * c + r2)
+
+
+def _weight(r: np.ndarray, c: float) -> np.ndarray:
+    return (c * c / (c * c + r * r)) ** 2
+
+
+@dataclass
+class _Corr:
+    """Correspondences of scan ``b``'s points ``q`` (its frame) to scan ``a``'s points ``p`` / normals ``n``."""
+
+    a: int
+    b: int
+    p: np.ndarray
+    n: np.ndarray
+    q: np.ndarray
+
+    def residual(self, P: np.ndarray) -> np.ndarray:
+        Pa, Pb = P[self.a], P[self.b]
+        xa, xb = self.p @ Pa[:3, :3].T + Pa[:3, 3], self.q @ Pb[:3, :3].T + Pb[:3, 3]
+        return np.einsum("ij,ij->i", self.n @ Pa[:3, :3].T, xb - xa)
+
+
+def _even_sample(points: np.ndarray, n: int, cell: float, offset: float, rng) -> np.ndarray:
+    """About ``n`` of ``points (K, 3)``: one random point per occupied cell of a grid of ``cell`` (shifted by
+    ``offset`` cells), so the sample covers the scan evenly (less variance than ``n`` uniform draws)."""
+    if len(points) <= n:
+        return points
+    perm = rng.permutation(len(points))
+    q = np.floor(points[perm] / cell + offset).astype(np.int64)
+    q -= q.min(0)
+    span = q.max(0) + 1
+    keys = (q[:, 0] * span[1] + q[:, 1]) * span[2] + q[:, 2]
+    _, first = np.unique(keys, return_index=True)
+    return points[perm[np.sort(first)]]
+
+
+class _Level:
+    """One resolution: KD-trees of every scan's points and each scan's fixed query sample."""
+
+    def __init__(self, pyramids: Sequence[ScanPyramid], level: int, active: np.ndarray, samples: int, seed: int,
+                 cache: dict | None = None, offset: float = 0.0):
+        from scipy.spatial import cKDTree
+
+        from mdgd_pyg.metrics import LazyNormals
+
+        self.pts = [p.points[level].astype(np.float64) for p in pyramids]
+        cache = {} if cache is None else cache  # scan -> (tree, normals), shared with metrics.crispness
+        for i in np.flatnonzero(active):
+            if i not in cache:
+                tree = cKDTree(self.pts[i])
+                cache[i] = (tree, LazyNormals(tree, self.pts[i]))
+        self.trees = {i: cache[i][0] for i in np.flatnonzero(active)}
+        self.nrm = {i: cache[i][1] for i in np.flatnonzero(active)}
+        rng = np.random.default_rng(seed + level)
+        cell = [pyramids[i].scales[level] * np.sqrt(max(len(p), 1) / samples) for i, p in enumerate(self.pts)]
+        self.sample = [_even_sample(p, samples, c, offset, rng) for p, c in zip(self.pts, cell, strict=True)]
+        self.lo = np.array([p.min(0) if len(p) else np.zeros(3) for p in self.pts])
+        self.hi = np.array([p.max(0) if len(p) else np.zeros(3) for p in self.pts])
+
+    def world_boxes(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        corners = np.stack([np.where(np.array(m)[None, :], self.hi, self.lo) for m in np.ndindex(2, 2, 2)], 1)
+        w = np.einsum("nij,nkj->nki", P[:, :3, :3], corners) + P[:, None, :3, 3]
+        return w.min(1), w.max(1)
+
+    def pairs(self, P: np.ndarray, group: np.ndarray, active: np.ndarray, d: float) -> list[tuple[int, int]]:
+        lo, hi = self.world_boxes(P)
+        idx = np.flatnonzero(active)
+        out = []
+        for x, a in enumerate(idx):
+            for b in idx[x + 1:]:
+                if group[a] == group[b] and np.all(lo[a] <= hi[b] + d) and np.all(lo[b] <= hi[a] + d):
+                    out.append((int(a), int(b)))
+        return out
+
+    def associate(self, a: int, b: int, P: np.ndarray, d: float) -> _Corr:
+        """Scan ``b``'s sample matched into scan ``a`` within ``d`` at the poses ``P``."""
+        T = np.linalg.solve(P[a], P[b])
+        q = self.sample[b]
+        dist, k = self.trees[a].query(q @ T[:3, :3].T + T[:3, 3], k=1, distance_upper_bound=d)
+        hit = np.isfinite(dist)
+        return _Corr(a, b, self.pts[a][k[hit]], self.nrm[a][k[hit]], q[hit])
+
+
+def _normal_equations(corrs: Sequence[_Corr], P: np.ndarray, n: int, c: float):
+    """``H (6n, 6n)``, ``g (6n,)`` and the robust cost at ``P`` (left perturbations about the world origin)."""
+    H = np.zeros((n, n, 6, 6))
+    g = np.zeros((n, 6))
+    cost = 0.0
+    for cr in corrs:
+        a, b = cr.a, cr.b
+        Pa, Pb = P[a], P[b]
+        xa, xb = cr.p @ Pa[:3, :3].T + Pa[:3, 3], cr.q @ Pb[:3, :3].T + Pb[:3, 3]
+        nw = cr.n @ Pa[:3, :3].T
+        r = np.einsum("ij,ij->i", nw, xb - xa)
+        w = _weight(r, c)
+        cost += float(_rho(r, c).sum())
+        Ja = np.concatenate((np.cross(nw, xb - xa) - np.cross(xa, nw), -nw), 1)  # d r / d xi_a
+        Jb = np.concatenate((np.cross(xb, nw), nw), 1)  # d r / d xi_b
+        wJa, wJb = Ja * w[:, None], Jb * w[:, None]
+        H[a, a] += Ja.T @ wJa
+        H[b, b] += Jb.T @ wJb
+        H[a, b] += Ja.T @ wJb
+        H[b, a] += Jb.T @ wJa
+        g[a] += wJa.T @ r
+        g[b] += wJb.T @ r
+    return H, g, cost
+
+
+def _degenerate_prior(Hkk: np.ndarray, centre: np.ndarray, radius: float, ratio: float):
+    """The weak directions of one scan's 6x6 block: ``(prior (6, 6) to add, [(kind, world axis), ...])``.
+
+    The block is re-expressed with rotations about the scan's ``centre`` and scaled by its ``radius`` (so a
+    rotation and a translation that move the scan's points equally weigh the same), then eigen-decomposed."""
+    A = np.eye(6)  # xi_origin = A xi_centre: v_origin = v_centre + centre x omega
+    m = centre
+    A[3:, :3] = np.array([[0, -m[2], m[1]], [m[2], 0, -m[0]], [-m[1], m[0], 0]])
+    S = np.diag([1 / radius] * 3 + [1.0] * 3)
+    Ht = S @ A.T @ Hkk @ A @ S
+    lam, V = np.linalg.eigh(Ht)
+    if lam[-1] <= 0:
+        return None, []
+    weak = lam < ratio * lam[-1]
+    if not weak.any():
+        return None, []
+    U = np.linalg.solve((A @ S).T, V[:, weak])  # prior rows u with u . xi_origin = v_tilde . xi_tilde
+    prior = 1e3 * lam[-1] * U @ U.T
+    axes = []
+    for v in V[:, weak].T:
+        rot, tr = np.linalg.norm(v[:3]), np.linalg.norm(v[3:])
+        kind, ax = ("rotation about", v[:3] / rot) if rot >= tr else ("translation along", v[3:] / tr)
+        axes.append((kind, ax))
+    return prior, axes
+
+
+def _solve(H: np.ndarray, g: np.ndarray, free: np.ndarray, lam: float) -> np.ndarray:
+    """The damped Gauss-Newton step ``(n, 6)`` of the ``free`` nodes (zero for the others)."""
+    idx = np.flatnonzero(free)
+    m = len(idx)
+    A = H[np.ix_(idx, idx)].transpose(0, 2, 1, 3).reshape(6 * m, 6 * m)
+    b = g[idx].reshape(-1)
+    d = np.diag(A).copy()
+    A = A + lam * np.diag(np.maximum(d, 1e-12 * max(d.max(), 1e-300)))
+    step = np.zeros_like(g)
+    try:
+        step[idx] = -np.linalg.solve(A, b).reshape(m, 6)
+    except np.linalg.LinAlgError:
+        step[idx] = -np.linalg.lstsq(A, b, rcond=None)[0].reshape(m, 6)
+    return step
+
+
+def _cost(corrs: Sequence[_Corr], P: np.ndarray, c: float) -> float:
+    return float(sum(_rho(cr.residual(P), c).sum() for cr in corrs))
+
+
+def _median_abs(corrs: Sequence[_Corr], P: np.ndarray) -> float:
+    r = [np.abs(cr.residual(P)) for cr in corrs]
+    return float(np.median(np.concatenate(r))) if r and sum(len(x) for x in r) else float("nan")
+
+
+def _fmt_axis(v: np.ndarray) -> str:
+    return "(" + ", ".join(f"{x:+.2f}" for x in v) + ")"
+
+
+def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Sequence[float], group: np.ndarray,
+                 placed: np.ndarray, roots: Sequence[int], names: Sequence[str] | None = None,
+                 graph_pairs: set[tuple[int, int]] | None = None,
+                 settings: JointSettings | None = None, cache: dict | None = None) -> FineResult:
+    """Refine the synchronised scan->world ``poses (N, 4, 4)`` of the ``placed`` scans jointly.
+
+    Args:
+        pyramids: one :class:`~mdgd_pyg.fine.clouds.ScanPyramid` per scan, at ``scales`` (coarse to fine).
+        group: ``(N,)`` connected component of each scan; scans of different groups are never paired.
+        placed: ``(N,)`` bool; unplaced scans are left alone.
+        roots: the scans held fixed (one per group: the gauge).
+        names: scan names for the notes (default ``scan_<k>``).
+        graph_pairs: the pose graph's pairs ``(i, j), i < j`` (marks :attr:`FinePair.in_graph`).
+        cache: a dict that receives the finest level's KD-trees and normals (for :func:`mdgd_pyg.metrics.crispness`
+            on the same clouds).
+
+    Returns:
+        :class:`~mdgd_pyg.fine.FineResult` (``poses`` are the input ones where the stage was undone).
+    """
+    cfg = settings or JointSettings()
+    cache = {} if cache is None else cache
+    n = len(pyramids)
+    names = list(names) if names is not None else [f"scan_{k}" for k in range(n)]
+    placed = np.asarray(placed, dtype=bool)
+    group = np.asarray(group)
+    fixed = np.zeros(n, dtype=bool)
+    fixed[list(roots)] = True
+    # Work about the centre of the placed scans: rotations about a far origin are nearly translations.
+    centre = np.mean([poses[i, :3, :3] @ p.points[-1].mean(0) + poses[i, :3, 3] for i, p in enumerate(pyramids)
+                      if placed[i]], axis=0)
+    shift = np.eye(4)
+    shift[:3, 3] = -centre
+    P0 = shift @ np.asarray(poses, dtype=np.float64)
+    P = P0.copy()
+    touched = np.zeros(n, dtype=bool)
+    weak: dict[int, list] = {}
+    accepted = rejected = 0
+    for level, s in enumerate(scales):
+        finest = level == len(scales) - 1
+        lv = _Level(pyramids, level, placed, cfg.samples_fine if finest else cfg.samples, cfg.seed,
+                    cache if finest else None)
+        d, c = cfg.distance * s, cfg.kernel * s
+        lam = 1e-4
+        tol = cfg.tol if finest else cfg.tol_coarse
+        pairs = None
+        for it in range(cfg.iterations):
+            corrs = []
+            for a, b in lv.pairs(P, group, placed, d) if pairs is None else pairs:
+                for x, y in ((a, b), (b, a)):
+                    cr = lv.associate(x, y, P, d)
+                    if len(cr.q) >= cfg.min_corr:
+                        corrs.append(cr)
+            if not corrs:
+                break
+            if it == 0:  # the level's pairs: those that overlap at its first association
+                pairs = sorted({(min(cr.a, cr.b), max(cr.a, cr.b)) for cr in corrs})
+            H, g, cost = _normal_equations(corrs, P, n, c)
+            seen = np.zeros(n, dtype=bool)
+            for cr in corrs:
+                seen[cr.a] = seen[cr.b] = True
+            free = seen & placed & ~fixed
+            if not free.any():
+                break
+            touched |= free
+            for k in np.flatnonzero(free):
+                centre_k = P[k, :3, :3] @ pyramids[k].points[level].mean(0) + P[k, :3, 3]
+                prior, axes = _degenerate_prior(H[k, k], centre_k, pyramids[k].radius, cfg.degenerate)
+                if prior is not None:
+                    H[k, k] += prior
+                    weak[k] = axes
+            for _ in range(6):
+                step = _solve(H, g, free, lam)
+                P_new = _exp_se3(step.reshape(-1, 6)) @ P
+                if _cost(corrs, P_new, c) < cost:
+                    P, lam = P_new, max(lam / 3, 1e-7)
+                    accepted += 1
+                    break
+                rejected += 1
+                lam *= 10
+            else:
+                break
+            radius = np.array([p.radius for p in pyramids])
+            moved = np.maximum(np.linalg.norm(step[:, :3], axis=1) * radius, np.linalg.norm(step[:, 3:], axis=1))
+            if _DEBUG:
+                print(f"level {level} s={s:.4g} corr={sum(len(x.q) for x in corrs)} cost={cost:.4g} "
+                      f"step={moved.max() / s:.3g} s lam={lam:.2g}")
+            if moved.max() < tol * s:
+                break
+    # The finest level's objective at the global and at the refined poses, with fresh correspondences each.
+    # An independent sample (another seed, the grid shifted by half a cell) judges the result.
+    lv = _Level(pyramids, len(scales) - 1, placed, cfg.samples_fine, cfg.seed + 1000, cache, offset=0.5)
+    d, c = cfg.distance * scales[-1], cfg.kernel * scales[-1]
+
+    def final_corrs(Q):
+        out = {}
+        for a, b in lv.pairs(Q, group, placed, d):
+            both = [lv.associate(x, y, Q, d) for x, y in ((a, b), (b, a))]
+            if sum(len(cr.q) for cr in both) >= 2 * cfg.min_corr:
+                out[(a, b)] = both
+        return out
+
+    before, after = final_corrs(P0), final_corrs(P)
+    notes = []
+    cost_before = sum(_cost(v, P0, c) for v in before.values())
+    cost_after = sum(_cost(v, P, c) for v in after.values())
+    # Compare on the same footing: per correspondence, over the pairs found at either poses.
+    undone = bool(before) and (cost_after / max(sum(len(cr.q) for v in after.values() for cr in v), 1)
+                               > cost_before / max(sum(len(cr.q) for v in before.values() for cr in v), 1))
+    if undone:
+        notes.append("fine registration undone: it raised the finest-level point-to-plane cost "
+                     f"({cost_before:.4g} -> {cost_after:.4g}); the global poses are kept")
+        P, after = P0.copy(), before
+    out_poses = np.linalg.solve(shift, P)
+    pairs = []
+    for (a, b), cr in sorted(after.items()):
+        m = min(len(lv.sample[a]), len(lv.sample[b]))
+        nc = sum(len(x.q) for x in cr)
+        bef = before.get((a, b)) or [lv.associate(x, y, P0, d) for x, y in ((a, b), (b, a))]
+        pairs.append(FinePair(a, b, float(min(1.0, nc / (2 * max(m, 1)))), int(nc), _median_abs(bef, P0),
+                              _median_abs(cr, P),
+                              bool(graph_pairs and (a, b) in graph_pairs)))
+    status, moved_deg, moved = [], np.zeros(n), np.zeros(n)
+    overlapping = np.zeros(n, dtype=bool)
+    for p in pairs:
+        overlapping[p.i] = overlapping[p.j] = True
+    for k in range(n):
+        R = out_poses[k, :3, :3] @ poses[k, :3, :3].T
+        moved_deg[k] = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+        m = pyramids[k].points[-1].mean(0)
+        moved[k] = np.linalg.norm((out_poses[k, :3, :3] - poses[k, :3, :3]) @ m + out_poses[k, :3, 3] - poses[k, :3, 3])
+        if not placed[k]:
+            status.append("not placed")
+        elif fixed[k]:
+            status.append("root")
+        elif not (touched[k] and overlapping[k]):
+            status.append("kept: no overlap at the fine resolution")
+            notes.append(f"{names[k]}: no overlap with another scan at the fine resolution; its global pose is kept")
+        else:
+            status.append("refined")
+        if k in weak and placed[k] and not fixed[k]:
+            desc = ", ".join(f"{kind} {_fmt_axis(ax)}" for kind, ax in weak[k])
+            status[-1] += f"; degenerate: {desc} held"
+            notes.append(f"{names[k]}: degenerate geometry (a plane or a line?): {desc} is not constrained by the "
+                         "overlaps and was held at the global pose")
+    return FineResult(mode="joint", poses=out_poses, moved_deg=moved_deg, moved=moved, status=status, pairs=pairs,
+                      scales=tuple(float(s) for s in scales), iterations=accepted, rejected=rejected, notes=notes)

@@ -1,0 +1,66 @@
+"""The fine stage as the pipeline runs it: pyramids (one job per scan), :func:`~mdgd_pyg.fine.joint.joint_refine`,
+then the merged cloud's crispness at the global and at the fine poses (docs/method.md §15)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from mdgd_pyg.fine.clouds import fine_scales, point_spacing, pyramid_job
+from mdgd_pyg.fine.joint import JointSettings, joint_refine
+from mdgd_pyg.fine.result import FineResult
+
+__all__ = ["MAX_POINTS", "gauge_roots", "fine_registration"]
+
+MAX_POINTS = 30000  # points per scan and level (the finest level is thinned evenly beyond it)
+
+
+def gauge_roots(poses: np.ndarray, group: np.ndarray, placed: np.ndarray) -> list[int]:
+    """One held scan per group of placed scans: the one the synchroniser put at the identity (its root)."""
+    out = []
+    for c in np.unique(group[placed]):
+        members = np.flatnonzero((group == c) & placed)
+        out.append(int(members[np.argmin(np.abs(poses[members] - np.eye(4)).sum((1, 2)))]))
+    return out
+
+
+def fine_registration(points: Sequence[np.ndarray], poses: np.ndarray, voxel_size: float, group: np.ndarray,
+                      placed: np.ndarray, names: Sequence[str] | None = None,
+                      graph_pairs: set[tuple[int, int]] | None = None, executor: Any = None, threads: int = 1,
+                      settings: JointSettings | None = None, levels: int = 4, progress: bool = False,
+                      ground_truth: np.ndarray | None = None) -> FineResult:
+    """Joint fine registration of the scans' own ``points`` (``N`` arrays ``(K_i, 3)``) from ``poses``.
+
+    Resolutions: ``v, v/2, ...`` down to the data's point spacing (the median of three placed scans,
+    :func:`~mdgd_pyg.fine.clouds.fine_scales`). Adds to the result the finest clouds' crispness
+    (:func:`mdgd_pyg.metrics.crispness` within ``voxel_size``) at the input and at the refined poses, and the
+    per-point residuals of up to ``settings.report_points`` points per scan; with ``ground_truth`` poses
+    ``(N, 4, 4)``, also the crispness at those (``crispness_gt``).
+    """
+    from mdgd_pyg.frontend.stages import map_jobs
+    from mdgd_pyg.metrics import crispness
+
+    cfg = settings or JointSettings()
+    placed = np.asarray(placed, dtype=bool)
+    probe = np.flatnonzero(placed)
+    probe = probe[np.linspace(0, len(probe) - 1, min(3, len(probe))).round().astype(int)]
+    spacing = float(np.median([point_spacing(points[i], cfg.seed) for i in probe]))
+    scales = fine_scales(voxel_size, spacing, levels)
+    pyramids = map_jobs(pyramid_job, [(p, scales, MAX_POINTS, threads) for p in points], executor, progress,
+                        "fine")
+    roots = gauge_roots(poses, group, placed)
+    cache: dict = {}  # the finest level's trees and normals, for the crispness too
+    res = joint_refine(pyramids, poses, scales, group, placed, roots, names, graph_pairs, cfg, cache)
+    pts = [p.points[-1].astype(np.float64) for p in pyramids]
+    main = placed & (group == 0)
+    kw = dict(max_distance=voxel_size, use=main, max_queries=cfg.report_points, seed=cfg.seed, cache=cache)
+    before = crispness(pts, None, poses, **kw)
+    after = crispness(pts, None, res.poses, **kw)
+    gt = {} if ground_truth is None else crispness(pts, None, ground_truth, **kw).as_dict()
+    idx = [q if main[i] else q[:0] for i, q in enumerate(after.queried)]
+    return replace(res, points=[p[k] for p, k in zip(pts, idx, strict=True)],
+                   residual=[a[k] for a, k in zip(after.per_point, idx, strict=True)],
+                   crispness_before=before.as_dict(), crispness_after=after.as_dict(), crispness_gt=gt)

@@ -1,0 +1,183 @@
+"""The joint fine-registration stage (mdgd_pyg.fine) and the crispness metric."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mdgd_pyg.fine.clouds import fine_scales, point_spacing
+from mdgd_pyg.fine.joint import JointSettings
+from mdgd_pyg.fine.stage import fine_registration, gauge_roots
+from mdgd_pyg.geometry import so3_exp
+from mdgd_pyg.metrics import crispness, relative_errors
+
+
+def _perturb(poses: np.ndarray, deg: float, dist: float, seed: int, keep: int = 0) -> np.ndarray:
+    """Left-multiply every pose but ``keep`` by a random rotation of ``deg`` and translation of ``dist``; then
+    re-gauge so that ``keep`` is the identity."""
+    rng = np.random.default_rng(seed)
+    out = poses.copy()
+    for k in range(len(poses)):
+        if k == keep:
+            continue
+        axis = rng.normal(size=3)
+        d = np.eye(4)
+        d[:3, :3] = so3_exp(np.radians(deg) * axis / np.linalg.norm(axis))
+        t = rng.normal(size=3)
+        d[:3, 3] = dist * t / np.linalg.norm(t)
+        out[k] = d @ poses[k]
+    return np.linalg.inv(out[keep]) @ out
+
+
+@pytest.fixture(scope="module")
+def object_scene():
+    from mdgd_pyg.synth import generate_scene
+
+    s = generate_scene("object", 3, n_scans=6)
+    gt = np.linalg.inv(s.gt_poses[0]) @ s.gt_poses  # scan 0 at the identity, as the synchroniser gauges
+    return s, gt
+
+
+def _run(scans, poses, voxel, **kw):
+    n = len(scans)
+    return fine_registration(scans, poses, voxel, np.zeros(n, dtype=np.int64), np.ones(n, dtype=bool),
+                             [f"s{i}" for i in range(n)], **kw)
+
+
+def test_fine_scales_halve_down_to_the_data_spacing():
+    assert fine_scales(0.04, 0.005) == (0.04, 0.02, 0.01, 0.005)
+    assert fine_scales(0.04, 0.008) == (0.04, 0.02, 0.01)  # 0.01 < 1.5 x 0.008: no extra level at the spacing
+    assert fine_scales(0.04, 0.001, levels=3) == (0.04, 0.02, 0.01)
+    assert fine_scales(0.01, 0.02) == (0.01,)
+    pts = np.stack(np.meshgrid(np.arange(50), np.arange(50), [0]), -1).reshape(-1, 3) * 0.01
+    assert point_spacing(pts) == pytest.approx(0.01)
+
+
+def test_joint_refinement_recovers_perturbed_poses(object_scene):
+    """From poses 1 degree / 2 voxels off, the stage lands within a small fraction of a voxel of the ground truth,
+    and the merged cloud is as crisp as at the ground truth."""
+    s, gt = object_scene
+    v = s.voxel_size
+    start = _perturb(gt, 1.0, 2 * v, seed=1)
+    re0, te0 = relative_errors(start, gt)
+    res = _run(s.scans, start, v, ground_truth=gt)
+    re, te = relative_errors(res.poses, gt)
+    assert np.median(re) < 0.1 * np.median(re0) and np.median(te) < 0.1 * np.median(te0)
+    assert np.median(te) < 0.1 * v
+    assert res.status[0] == "root" and all(st == "refined" for st in res.status[1:])
+    np.testing.assert_allclose(res.poses[0], start[0])  # the gauge is held
+    assert res.crispness_after["median"] < 0.5 * res.crispness_before["median"]
+    assert res.crispness_after["median"] <= 1.1 * res.crispness_gt["median"]
+    assert res.moved_deg[1:].min() > 0.3  # each perturbed scan moved back by about its 1 degree
+    assert len(res.pairs) >= 5 and all(not p.after > p.before for p in res.pairs)  # nan: no overlap before
+    assert [len(p) for p in res.points] == [len(r) for r in res.residual]
+
+
+def test_ground_truth_stays_where_it_is(object_scene):
+    """Started at the ground truth (noise-free poses), the stage moves no scan by more than its noise allows, and
+    the merged cloud is no less crisp (the stage is undone when an independent sample says it is worse)."""
+    s, gt = object_scene
+    res = _run(s.scans, gt, s.voxel_size)
+    re, te = relative_errors(res.poses, gt)
+    assert np.max(te) < 0.15 * s.voxel_size and np.max(re) < 0.05
+    assert res.crispness_after["median"] <= 1.01 * res.crispness_before["median"]
+
+
+def test_a_scan_that_overlaps_nothing_keeps_its_pose(object_scene):
+    s, gt = object_scene
+    scans = [*s.scans[:3], s.scans[3]]
+    far = gt[:4].copy()
+    far[3, :3, 3] += 50 * s.voxel_size * 100  # placed (same group) but nowhere near the others
+    res = _run(scans, far, s.voxel_size)
+    assert res.status[3] == "kept: no overlap at the fine resolution"
+    np.testing.assert_allclose(res.poses[3], far[3])
+    assert any(n.startswith("s3: no overlap") for n in res.notes)
+
+
+def test_a_plane_does_not_slide_or_spin():
+    """Two scans of one noisy plane, the second 2 voxels off along the normal, a bit off in-plane and about the
+    normal: the stage removes the normal offset and tilt, holds the in-plane translations and the spin, and says
+    the scan is degenerate."""
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-1, 1, (20000, 2))
+    plane = np.c_[xy, rng.normal(0, 0.001, len(xy))]
+    v = 0.02
+    start = np.tile(np.eye(4), (2, 1, 1))
+    start[1, :3, :3] = so3_exp(np.radians(np.array([0.3, 0.0, 2.0])))  # small tilt about x, 2 deg about z
+    start[1, :3, 3] = [0.01, -0.015, 2 * v]
+    res = _run([plane, plane[::-1].copy()], start, v)
+    P = res.poses[1]
+    assert abs(P[2, 3]) < 0.1 * v  # the normal offset is gone
+    assert abs(P[2, 0]) < 1e-3 and abs(P[2, 1]) < 1e-3  # and the tilt
+    np.testing.assert_allclose(P[:2, 3], start[1, :2, 3], atol=2e-3)  # in-plane translation held
+    spin = np.degrees(np.arctan2(P[1, 0], P[0, 0]))
+    assert spin == pytest.approx(2.0, abs=0.05)  # the rotation about the normal held
+    assert "degenerate" in res.status[1]
+    assert any("s1: degenerate geometry" in n for n in res.notes)
+
+
+def test_a_step_that_raises_the_cost_is_rejected(object_scene, monkeypatch):
+    """Levenberg-Marquardt refuses steps that do not lower the objective: with a solver that only proposes bad
+    steps, no pose changes."""
+    import mdgd_pyg.fine.joint as joint
+
+    s, gt = object_scene
+    start = _perturb(gt, 0.5, s.voxel_size, seed=2)
+    monkeypatch.setattr(joint, "_solve", lambda H, g, free, lam: np.where(free[:, None], 0.05, 0.0) * np.ones_like(g))
+    res = _run(s.scans, start, s.voxel_size)
+    assert res.iterations == 0 and res.rejected > 0
+    np.testing.assert_allclose(res.poses, start, atol=1e-12)
+
+
+def test_groups_keep_their_own_gauge(object_scene):
+    s, gt = object_scene
+    group = np.array([0, 0, 0, 1, 1, 1])
+    poses = gt.copy()
+    poses[3:] = np.linalg.inv(gt[3]) @ gt[3:]  # the second group in its own frame (scan 3 at the identity)
+    assert gauge_roots(poses, group, np.ones(6, dtype=bool)) == [0, 3]
+    res = fine_registration(s.scans, _perturb(poses, 0.3, 0.5 * s.voxel_size, seed=3, keep=0), s.voxel_size, group,
+                            np.ones(6, dtype=bool))
+    assert all(p.i // 3 == p.j // 3 for p in res.pairs)  # never paired across groups
+
+
+def test_crispness_measures_the_gap_between_two_copies_of_a_plane():
+    rng = np.random.default_rng(0)
+    p = np.c_[rng.uniform(0, 1, (4000, 2)), np.zeros(4000)]
+    n = np.tile([0.0, 0.0, 1.0], (len(p), 1))
+    P = np.tile(np.eye(4), (2, 1, 1))
+    P[1, 2, 3] = 0.01
+    c = crispness([p, p], [n, n], P, max_distance=0.05)
+    assert c.median == pytest.approx(0.01) and c.coverage == 1.0
+    assert crispness([p, p], None, P, max_distance=0.05, max_queries=500).median == pytest.approx(0.01, rel=1e-3)
+    assert np.isnan(crispness([p, p], [n, n], P, max_distance=0.005).median)  # 1 cm apart: not within 5 mm
+    far = P.copy()
+    far[1, 0, 3] = 5.0
+    assert crispness([p, p], [n, n], far, max_distance=0.05).n_points == 0
+
+
+def test_pipeline_modes():
+    """``fine="joint"`` (the default) records the stage and the crispness; ``"pairwise"`` and ``"off"`` do not run
+    it. The joint stage lands the scans closer than no fine stage and about as close as the pairwise one (on this
+    smooth object both reach the noise floor: 0.27 and 0.21 mm median pair translation error)."""
+    from mdgd_pyg.pipeline import register_scans
+    from mdgd_pyg.synth import generate_scene
+
+    s = generate_scene("object", 4, n_scans=6)
+    kw = dict(voxel_size=s.voxel_size, max_keypoints=1500, progress=False, ground_truth=s.gt_poses,
+              sync="hr-irls")
+    joint = register_scans(list(s.scans), **kw)
+    pair = register_scans(list(s.scans), fine="pairwise", **kw)
+    off = register_scans(list(s.scans), fine="off", **kw)
+    assert joint.config.fine == "joint" and "fine" in joint.times and joint.fine is not None
+    assert "refine" in pair.times and pair.fine is None and not pair.quality
+    assert "fine" not in off.times and "refine" not in off.times
+    assert set(joint.quality) == {"crispness", "crispness_gt"}
+    te = {name: np.median(relative_errors(r.poses, s.gt_poses)[1]) for name, r in
+          (("joint", joint), ("pairwise", pair), ("off", off))}
+    assert te["joint"] < 0.5 * te["off"] and te["joint"] < 1.5 * te["pairwise"]
+    assert joint.quality["crispness"]["median"] <= 1.1 * joint.quality["crispness_gt"]["median"]
+
+
+def test_settings_are_frozen():
+    with pytest.raises(AttributeError):
+        JointSettings().samples = 3
