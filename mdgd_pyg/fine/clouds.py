@@ -42,8 +42,8 @@ def fine_scales(voxel_size: float, spacing: float, levels: int = 4) -> tuple[flo
 @dataclass(frozen=True)
 class ScanPyramid:
     """One scan at the fine stage's resolutions: ``points[l]`` ``(K_l, 3)`` float32 in the scan's frame, coarse to
-    fine, at ``scales``; ``radius``: half the diagonal of its bounding box. Normals are estimated where correspondences land
-    (:class:`mdgd_pyg.metrics.LazyNormals`): a few thousand points per scan rather than all of them."""
+    fine, at ``scales``; ``radius``: half the diagonal of its bounding box. Normals are estimated where
+    correspondences land (:class:`mdgd_pyg.metrics.LazyNormals`): a few thousand points per scan, not all."""
 
     points: tuple[np.ndarray, ...]
     radius: float

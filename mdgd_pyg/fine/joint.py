@@ -46,8 +46,9 @@ class JointSettings:
     """Knobs of :func:`joint_refine` (lengths in voxels of the current level).
 
     distance: correspondence distance. kernel: the Geman-McClure scale. samples, samples_fine: points per scan
-    matched into each overlapping scan at the coarse levels and at the finest (the result's accuracy is set there:
-    on a generated object 500 random points per scan left 0.05 deg median pair error, 2000 even ones 0.02). iterations: at most, per level. min_corr: correspondences for a pair to count.
+    matched into each overlapping scan at the coarse levels and at the finest (the result's accuracy is set
+    there: on a generated object 500 random points per scan left 0.05 deg median pair error, 2000 even ones
+    0.03). iterations: at most, per level. min_corr: correspondences for a pair to count.
     tol, tol_coarse: the finest / the coarser levels' convergence threshold on the largest step (rotation times
     scan radius, or translation): a coarse level only has to bring the next one into its basin.
     degenerate: a direction of a scan's normal equations whose eigenvalue is below this fraction of the largest
