@@ -171,3 +171,60 @@ def test_drop_in_use_in_a_plain_pyg_model():
         opt.step()
         losses.append(loss.item())
     assert losses[-1] < 0.5 * losses[0]
+
+
+def _unfused(conv: ConfidenceAttentionConv):
+    """The same layer forced onto ``propagate`` (a message hook disables the fused step)."""
+    conv.register_message_forward_hook(lambda module, inputs, output: None)
+    return conv
+
+
+@pytest.mark.parametrize("edge_dim", [None, 3])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.bfloat16])
+def test_fused_default_path_equals_message_passing(edge_dim, dtype):
+    """The default options (``message="source_edge"``, no confidences) run one fused autograd step; outputs and
+    gradients (nodes, edge features, every parameter) are those of ``propagate``."""
+    torch.manual_seed(3)
+    n, e = 12, 40
+    x = torch.randn(n, 6, dtype=dtype, requires_grad=True)
+    ei = torch.randint(0, n, (2, e))
+    ea = None if edge_dim is None else torch.randn(e, edge_dim, dtype=dtype, requires_grad=True)
+    conv = ConfidenceAttentionConv(6, 8, heads=2, edge_dim=edge_dim).to(dtype)
+    ref = _unfused(ConfidenceAttentionConv(6, 8, heads=2, edge_dim=edge_dim).to(dtype))
+    ref.load_state_dict(conv.state_dict())
+    assert conv._can_fuse(None, None, None) and not ref._can_fuse(None, None, None)
+    outs, grads = [], []
+    for layer in (conv, ref):
+        x.grad = None
+        if ea is not None:
+            ea.grad = None
+        out = layer(x, ei, ea)
+        (out.float() * torch.linspace(-1, 1, out.numel()).view_as(out)).sum().backward()
+        outs.append(out.detach())
+        grads.append([x.grad] + ([] if ea is None else [ea.grad]) + [p.grad for p in layer.parameters()])
+    tol = dict(atol=5e-2, rtol=5e-2) if dtype == torch.bfloat16 else dict(atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(outs[0], outs[1], **tol)
+    for a, b in zip(*grads, strict=True):
+        torch.testing.assert_close(a, b, **tol)
+
+
+def test_fused_path_gradcheck_bipartite_and_sizes():
+    torch.manual_seed(4)
+    xs = torch.randn(5, 3, dtype=torch.float64, requires_grad=True)
+    xd = torch.randn(4, 2, dtype=torch.float64, requires_grad=True)
+    ei = torch.tensor([[0, 1, 4, 4, 2, 3], [0, 0, 1, 3, 3, 3]])
+    ea = torch.randn(6, 2, dtype=torch.float64, requires_grad=True)
+    conv = ConfidenceAttentionConv((3, 2), 4, heads=2, edge_dim=2).double()
+    assert torch.autograd.gradcheck(lambda a, b, c: conv((a, b), ei, c), (xs, xd, ea))
+    ref = _unfused(ConfidenceAttentionConv((3, 2), 4, heads=2, edge_dim=2).double())
+    ref.load_state_dict(conv.state_dict())
+    torch.testing.assert_close(conv((xs, xd), ei, ea, size=(5, 4)), ref((xs, xd), ei, ea, size=(5, 4)))
+    for layer in (conv, ref):  # a size that disagrees with x: propagate's error on both paths
+        with pytest.raises(ValueError, match="expected size 6"):
+            layer((xs, xd), ei, ea, size=(5, 6))
+    # the paths that keep propagate: training dropout, attention weights, confidences
+    conv.dropout = 0.5
+    assert not conv.train()._can_fuse(None, None, None) and conv.eval()._can_fuse(None, None, None)
+    assert not conv._can_fuse(None, None, True) and not conv._can_fuse(torch.ones(1), None, None)
+    with pytest.raises(IndexError, match="larger than 4"):
+        conv((xs, xd), torch.tensor([[5], [0]]), ea[:1])

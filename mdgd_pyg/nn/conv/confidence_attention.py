@@ -17,6 +17,7 @@ from torch_geometric.utils import add_self_loops as add_self_loops_fn
 from torch_geometric.utils import softmax
 
 from mdgd_pyg.nn.conv._edges import as_edge_index
+from mdgd_pyg.nn.conv._fused import fused_attention
 
 __all__ = ["ConfidenceAttentionConv"]
 
@@ -253,9 +254,17 @@ class ConfidenceAttentionConv(MessagePassing):
         cx = None
         if conf_src is not None and self.proj_conf is not None and self.message_mode == "source_edge":
             cx = F.linear(conf_src, self.proj_conf.weight[:, : self.conf_channels], self.proj_conf.bias)
-        agg = self.propagate(edge_index, q=q, kx=kx, vx=vx, x=(x_src, x_dst), edge_attr=edge_attr,
-                             conf=(conf_src, conf_dst), cx=cx, edge_conf=edge_conf, size=(n_src, n_dst))
-        alpha, self._alpha = self._alpha, None
+        if (self._can_fuse(conf, edge_conf, return_attention_weights) and x_src.size(0) == n_src
+                and x_dst.size(0) == n_dst):  # (a size= that disagrees with x: propagate's error)
+            f = self._src_channels()
+            w_k = w_v = None
+            if edge_attr is not None:
+                w_k, w_v = self.proj_k.weight[:, f:], self.proj_v.weight[:, f:]
+            agg, alpha = fused_attention(q, kx, vx, edge_attr, w_k, w_v, edge_index[0], edge_index[1], n_dst)
+        else:
+            agg = self.propagate(edge_index, q=q, kx=kx, vx=vx, x=(x_src, x_dst), edge_attr=edge_attr,
+                                 conf=(conf_src, conf_dst), cx=cx, edge_conf=edge_conf, size=(n_src, n_dst))
+            alpha, self._alpha = self._alpha, None
         out = self.w_concat(agg[..., :d].reshape(-1, self.out_channels))
         if self.lin_skip is not None:
             out = out + self.lin_skip(x_dst)
@@ -275,6 +284,20 @@ class ConfidenceAttentionConv(MessagePassing):
         if isinstance(return_attention_weights, bool) and return_attention_weights:
             return (*result, (edge_index, alpha)) if conf is not None else (out, (edge_index, alpha))
         return result
+
+    def _can_fuse(self, conf, edge_conf, return_attention_weights) -> bool:
+        """Whether :func:`fused_attention` may replace ``propagate``: the default path (``message="source_edge"``,
+        no confidences, no active dropout), no message-passing hooks or explain mode that expect ``message()`` to
+        run, and no request for the attention weights (the fused step returns them without a gradient)."""
+        if self.message_mode != "source_edge" or conf is not None or edge_conf is not None:
+            return False
+        if self.training and self.dropout > 0 or return_attention_weights or self.explain:
+            return False
+        if torch.compiler.is_compiling():
+            return False
+        return not any((self._propagate_forward_pre_hooks, self._propagate_forward_hooks,
+                        self._message_forward_pre_hooks, self._message_forward_hooks,
+                        self._aggregate_forward_pre_hooks, self._aggregate_forward_hooks))
 
     def _self_loops(self, edge_index, edge_attr, edge_conf, n):
         """GATConv's self-loops: drop existing ones, add one per node with ``fill_value`` edge features."""
