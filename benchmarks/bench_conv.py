@@ -5,13 +5,16 @@
 Sizes (issue 12): 64 input and output channels, 4 heads (16 per head; GATConv / TransformerConv get
 ``out_channels=16, heads=4``, concatenated to 64), edge features of 16 dims, one torch thread. Every repeat runs
 each layer once, in turn (interleaved, so slow phases of a shared machine hit all layers alike); the time is the
-median over repeats after one warm-up. "concatenated" is the layer's original formula ``W [x_j || e_ij]`` per edge
-with the same parameters; its output is compared with the layer's (the split ``W^x x_j + W^e e_ij``).
+median over repeats after one warm-up (the minimum is shown too: on a shared machine it is the least disturbed
+run). "propagate (before)" is the same layer forced onto its message-passing path (a no-op message hook), which is
+what the default options ran before the fused step; "concatenated" is the layer's original formula
+``W [x_j || e_ij]`` per edge with the same parameters. Both outputs are compared with the layer's.
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
 import math
 import os
 import statistics
@@ -50,15 +53,22 @@ def main() -> int:
     ei = torch.randint(0, N, (2, E))
     ea = torch.randn(E, De)
     ours = ConfidenceAttentionConv(F, F, heads=H, edge_dim=De)
+    before = ConfidenceAttentionConv(F, F, heads=H, edge_dim=De)
+    before.load_state_dict(ours.state_dict())
+    before.register_message_forward_hook(lambda module, inputs, output: None)  # forces propagate
     layers = {}
     gat = GATConv(F, F // H, heads=H, edge_dim=De, add_self_loops=False)
     tr = TransformerConv(F, F // H, heads=H, edge_dim=De, root_weight=False)
     layers["GATConv"] = lambda: gat(x, ei, ea)
     layers["TransformerConv"] = lambda: tr(x, ei, ea)
     layers["ConfidenceAttentionConv"] = lambda: ours(x, ei, ea)
+    layers["ConfidenceAttentionConv, propagate (before)"] = lambda: before(x, ei, ea)
     layers["ConfidenceAttentionConv, concatenated (before)"] = lambda: concatenated(ours, x, ei, ea)
     with torch.no_grad():
-        diff = (ours(x, ei, ea) - concatenated(ours, x, ei, ea)).abs().max().item()
+        y = ours(x, ei, ea)
+        diff = (y - concatenated(ours, x, ei, ea)).abs().max().item()
+        diff_before = (y - before(x, ei, ea)).abs().max().item()
+    load0 = os.getloadavg()[0]
     times: dict[str, list[float]] = {k: [] for k in layers}
     for r in range(args.repeats + 1):
         for name, fn in layers.items():
@@ -67,12 +77,17 @@ def main() -> int:
             if r:
                 times[name].append(time.perf_counter() - start)
     med = {k: statistics.median(v) for k, v in times.items()}
-    lines = ["| layer | forward+backward s (median) | / GATConv | / TransformerConv |", "|---|---|---|---|"]
+    low = {k: min(v) for k, v in times.items()}
+    lines = ["| layer | forward+backward s (median) | / GATConv | / TransformerConv | min s | min / GATConv's min |",
+             "|---|---|---|---|---|---|"]
     for k, v in med.items():
-        lines.append(f"| {k} | {v:.4f} | {v / med['GATConv']:.2f} | {v / med['TransformerConv']:.2f} |")
+        lines.append(f"| {k} | {v:.4f} | {v / med['GATConv']:.2f} | {v / med['TransformerConv']:.2f} | "
+                     f"{low[k]:.4f} | {low[k] / low['GATConv']:.2f} |")
     table = "\n".join(lines)
     note = (f"\nN = {N}, E = {E}, 64 channels, 4 heads, edge_dim 16, one thread, {args.repeats} interleaved repeats; "
-            f"max |split - concatenated| output = {diff:.1e}; load average {os.getloadavg()[0]:.1f}.\n")
+            f"max |output - propagate (before)| = {diff_before:.1e}, max |output - concatenated| = {diff:.1e}; "
+            f"load average {load0:.1f} at the start, {os.getloadavg()[0]:.1f} at the end; torch {torch.__version__}, "
+            f"{datetime.date.today().isoformat()}.\n")
     print(table + note)
     if args.out:
         with open(args.out, "a") as f:

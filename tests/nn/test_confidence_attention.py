@@ -181,13 +181,16 @@ def _unfused(conv: ConfidenceAttentionConv):
 
 @pytest.mark.parametrize("edge_dim", [None, 3])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.bfloat16])
-def test_fused_default_path_equals_message_passing(edge_dim, dtype):
+@pytest.mark.parametrize("target_sorted", [False, True])
+def test_fused_default_path_equals_message_passing(edge_dim, dtype, target_sorted):
     """The default options (``message="source_edge"``, no confidences) run one fused autograd step; outputs and
-    gradients (nodes, edge features, every parameter) are those of ``propagate``."""
+    gradients (nodes, edge features, every parameter) are those of ``propagate``, for edges in any order."""
     torch.manual_seed(3)
     n, e = 12, 40
     x = torch.randn(n, 6, dtype=dtype, requires_grad=True)
     ei = torch.randint(0, n, (2, e))
+    if target_sorted:
+        ei = ei[:, ei[1].argsort()]
     ea = None if edge_dim is None else torch.randn(e, edge_dim, dtype=dtype, requires_grad=True)
     conv = ConfidenceAttentionConv(6, 8, heads=2, edge_dim=edge_dim).to(dtype)
     ref = _unfused(ConfidenceAttentionConv(6, 8, heads=2, edge_dim=edge_dim).to(dtype))

@@ -8,12 +8,22 @@ For edges :math:`j \rightarrow i` (``src[e] = j``, ``dst[e] = i``), with the per
     \alpha_e = \operatorname{softmax}_{e \in \mathrm{in}(i)} \langle q_i, k_e \rangle_h, \quad
     o_i = \textstyle\sum_{e \in \mathrm{in}(i)} \alpha_e v_e
 
-The forward runs the same ATen kernels in the same order as the message-passing formulation (gathers with
-``index_select``, ``addmm`` accumulating into the gathered keys / values, PyG's ``softmax``, sums in edge order), so
-the results agree with it bit for bit on CPU. What it saves is memory traffic: autograd through the composed
-operations allocates and writes a dozen ``E x C`` tensors per step; here the backward writes into one ``E x C``
-buffer reused for the value, key and query gradients, and scatters with ``index_add_``. Only first derivatives
-(``once_differentiable``).
+The message-passing formulation (``propagate`` with ``message()``) lets autograd record every per-edge
+intermediate: about a dozen ``E x C`` tensors are allocated and written per forward + backward, and its sums
+(``scatter_add_`` / ``index_add_``) sort the index on every call. Here, with the same formula and the same
+parameters:
+
+* the edges are put in target order once (a stable sort, so a target's in-edges keep their order);
+* the keys and values are gathered with ``index_select`` and the edge terms accumulated *into* them
+  (``addmm_``), the logit product's buffer is reused for the values;
+* the sums over in-edges are products with the ``(N, E)`` incidence matrix in CSR form (MKL on CPU, float32 /
+  float64; ``index_add_`` elsewhere);
+* the backward is written out (softmax backward included) and reuses one ``E x C`` buffer for the value, key and
+  query gradients.
+
+The logits and the softmax are PyG's, computed in the same order, so the outputs equal the message-passing path's
+up to float rounding (bit for bit in the benchmark of ``benchmarks/bench_conv.py``). Only first derivatives
+(``once_differentiable``); ``alpha`` is returned without a gradient.
 """
 
 from __future__ import annotations
@@ -54,10 +64,11 @@ class _SumBy:
     float rounding.
     """
 
-    def __init__(self, index: Tensor, n: int, dtype: torch.dtype):
+    def __init__(self, index: Tensor, n: int, dtype: torch.dtype, order: Tensor | None = None):
         self.index, self.n, self.csr = index, n, None
         if index.device.type == "cpu" and dtype in (torch.float32, torch.float64):
-            order = torch.sort(index, stable=True).indices
+            if order is None:
+                order = torch.sort(index, stable=True).indices
             crow = index.new_zeros(n + 1)
             torch.cumsum(torch.bincount(index, minlength=n), 0, out=crow[1:])
             with warnings.catch_warnings():
@@ -81,33 +92,43 @@ class _FusedAttention(torch.autograd.Function):
             raise ValueError(f"fused_attention: {n_q} queries for {n_dst} targets, {kx.size(0)} keys and "
                              f"{vx.size(0)} values")
         C, E = H * d, src.numel()
+        # Edges in target order: the gathers and sums over a target's in-edges then read consecutive rows, and the
+        # target CSR needs no sort. Stable, so a target's in-edges keep their order and every sum is unchanged.
+        order, ea = None, edge_attr
+        if E > 1 and not bool((dst[1:] >= dst[:-1]).all()):
+            order = torch.sort(dst, stable=True).indices
+            src, dst = src.index_select(0, order), dst.index_select(0, order)
+            ea = None if edge_attr is None else edge_attr.index_select(0, order)
         k = _gather(kx, src)
-        if edge_attr is not None:
-            k.addmm_(edge_attr, w_k.t())
-        q_i = _gather(q, dst)  # (E, H, d)
+        if ea is not None:
+            k.addmm_(ea, w_k.t())
+        q_i = _gather(q.reshape(n_q, C), dst).view(E, H, d)  # 2-D: index_select's fast row copy
         buf = q_i * k.view(E, H, d)
         alpha = softmax(buf.sum(-1), dst, None, n_dst)  # (E, H)
         v = _gather(vx, src, out=buf.view(E, C))  # the product is spent: its buffer takes the values
-        if edge_attr is not None:
-            v.addmm_(edge_attr, w_v.t())
-        by_dst = _SumBy(dst, n_dst, buf.dtype)
+        if ea is not None:
+            v.addmm_(ea, w_v.t())
+        by_dst = _SumBy(dst, n_dst, buf.dtype, order=torch.arange(E, device=dst.device))
         out = by_dst(buf * alpha.unsqueeze(-1))
-        ctx.save_for_backward(edge_attr, w_k, w_v, src, dst)
-        ctx.by_dst = by_dst
+        ctx.save_for_backward(w_k, w_v)
+        ctx.by_dst, ctx.order, ctx.src, ctx.dst, ctx.ea = by_dst, order, src, dst, ea
         ctx.q_i, ctx.k, ctx.v, ctx.alpha = q_i, k, v, alpha
         ctx.sizes = (n_q, kx.size(0), n_dst, H, d)
+        if order is not None:
+            alpha = torch.empty_like(alpha).index_copy_(0, order, alpha)  # back in the caller's edge order
         ctx.mark_non_differentiable(alpha)
         return out, alpha
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_out: Tensor, _grad_alpha: Tensor | None):
-        edge_attr, w_k, w_v, src, dst = ctx.saved_tensors
+        w_k, w_v = ctx.saved_tensors
+        edge_attr, src, dst = ctx.ea, ctx.src, ctx.dst
         q_i, k, v, alpha = ctx.q_i, ctx.k, ctx.v, ctx.alpha
         n_q, n_src, n_dst, H, d = ctx.sizes
         E, C = src.numel(), H * d
         need_q, need_kx, need_vx, need_e, need_wk, need_wv = ctx.needs_input_grad[:6]
-        g = grad_out.reshape(n_dst, H, d).index_select(0, dst)  # (E, H, d): the one E x C buffer
+        g = grad_out.reshape(n_dst, C).index_select(0, dst).view(E, H, d)  # the one E x C buffer
         g_alpha = (g * v.view(E, H, d)).sum(-1)
         # softmax backward: d logit = alpha * (d alpha - sum_{in(i)} alpha d alpha)
         s = g_alpha.new_zeros(n_dst, H).index_add_(0, dst, alpha * g_alpha)
@@ -134,6 +155,8 @@ class _FusedAttention(torch.autograd.Function):
         if need_q:
             torch.mul(k.view(E, H, d), g_logit, out=g)  # d q_i
             grad_q = ctx.by_dst(g)
+        if grad_e is not None and ctx.order is not None:
+            grad_e = torch.empty_like(grad_e).index_copy_(0, ctx.order, grad_e)
         return grad_q, grad_kx, grad_vx, grad_e, grad_wk, grad_wv, None, None, None
 
 
