@@ -231,3 +231,19 @@ def test_fused_path_gradcheck_bipartite_and_sizes():
     assert not conv._can_fuse(None, None, True) and not conv._can_fuse(torch.ones(1), None, None)
     with pytest.raises(IndexError, match="larger than 4"):
         conv((xs, xd), torch.tensor([[5], [0]]), ea[:1])
+
+
+def test_fused_attention_weights_in_the_callers_edge_order():
+    from mdgd_pyg.nn.conv._fused import fused_attention
+
+    torch.manual_seed(5)
+    x, ei, ea = torch.randn(7, 4), torch.randint(0, 7, (2, 30)), torch.randn(30, 2)
+    conv = ConfidenceAttentionConv(4, 4, heads=2, edge_dim=2)
+    _, (_, alpha) = conv(x, ei, ea, return_attention_weights=True)  # propagate
+    q = conv.proj_q(x).view(-1, 2, 2) / math.sqrt(2)
+    kx, vx = conv._node_kv(x)
+    w_k, w_v = conv.proj_k.weight[:, 4:], conv.proj_v.weight[:, 4:]
+    out, a = fused_attention(q, kx, vx, ea, w_k, w_v, ei[0], ei[1], 7, return_alpha=True)
+    torch.testing.assert_close(a, alpha)
+    assert fused_attention(q, kx, vx, ea, w_k, w_v, ei[0], ei[1], 7)[1] is None
+    torch.testing.assert_close(conv.w_concat(out.reshape(7, 4)), conv(x, ei, ea))

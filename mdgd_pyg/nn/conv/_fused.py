@@ -86,7 +86,7 @@ class _SumBy:
 class _FusedAttention(torch.autograd.Function):
     @staticmethod
     def forward(ctx, q: Tensor, kx: Tensor, vx: Tensor, edge_attr: Tensor | None, w_k: Tensor | None,
-                w_v: Tensor | None, src: Tensor, dst: Tensor, n_dst: int):
+                w_v: Tensor | None, src: Tensor, dst: Tensor, n_dst: int, return_alpha: bool):
         n_q, H, d = q.shape
         if n_q != n_dst or kx.size(0) != vx.size(0):
             raise ValueError(f"fused_attention: {n_q} queries for {n_dst} targets, {kx.size(0)} keys and "
@@ -114,7 +114,9 @@ class _FusedAttention(torch.autograd.Function):
         ctx.by_dst, ctx.order, ctx.src, ctx.dst, ctx.ea = by_dst, order, src, dst, ea
         ctx.q_i, ctx.k, ctx.v, ctx.alpha = q_i, k, v, alpha
         ctx.sizes = (n_q, kx.size(0), n_dst, H, d)
-        if order is not None:
+        if not return_alpha:
+            alpha = alpha.new_empty(0)
+        elif order is not None:
             alpha = torch.empty_like(alpha).index_copy_(0, order, alpha)  # back in the caller's edge order
         ctx.mark_non_differentiable(alpha)
         return out, alpha
@@ -157,15 +159,17 @@ class _FusedAttention(torch.autograd.Function):
             grad_q = ctx.by_dst(g)
         if grad_e is not None and ctx.order is not None:
             grad_e = torch.empty_like(grad_e).index_copy_(0, ctx.order, grad_e)
-        return grad_q, grad_kx, grad_vx, grad_e, grad_wk, grad_wv, None, None, None
+        return grad_q, grad_kx, grad_vx, grad_e, grad_wk, grad_wv, None, None, None, None
 
 
 def fused_attention(q: Tensor, kx: Tensor, vx: Tensor, edge_attr: Tensor | None, w_k: Tensor | None,
-                    w_v: Tensor | None, src: Tensor, dst: Tensor, n_dst: int) -> tuple[Tensor, Tensor]:
+                    w_v: Tensor | None, src: Tensor, dst: Tensor, n_dst: int, return_alpha: bool = False
+                    ) -> tuple[Tensor, Tensor | None]:
     """``(o, alpha)``: the aggregated values ``(n_dst, H, d)`` and the attention weights ``(E, H)``.
 
     ``q``: ``(N_dst, H, d)`` queries, already scaled by ``1/sqrt(d)``; ``kx`` / ``vx``: ``(N_src, H*d)``;
     ``edge_attr``: ``(E, D)`` or ``None``; ``w_k`` / ``w_v``: ``(H*d, D)`` edge columns of the key / value weights.
-    ``alpha`` carries no gradient.
+    ``alpha`` (in the caller's edge order) carries no gradient; it is ``None`` unless ``return_alpha``.
     """
-    return _FusedAttention.apply(q, kx, vx, edge_attr, w_k, w_v, src, dst, n_dst)
+    out, alpha = _FusedAttention.apply(q, kx, vx, edge_attr, w_k, w_v, src, dst, n_dst, return_alpha)
+    return out, alpha if return_alpha else None
