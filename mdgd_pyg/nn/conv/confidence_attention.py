@@ -84,6 +84,11 @@ class ConfidenceAttentionConv(MessagePassing):
       features would be misaligned; pass a ``(2, E)`` ``Tensor`` or ``EdgeIndex`` instead (a clear
       ``ValueError``). ``int32`` indices are accepted (converted to ``int64``).
     * There is no ``concat=False`` (heads are always concatenated and mixed by ``W_o``).
+    * With ``message="source_edge"``, no confidences, no active dropout and no ``return_attention_weights``, the
+      gathers, softmax and sums run as one fused autograd step (``mdgd_pyg/nn/conv/_fused.py``: the same outputs
+      up to float rounding, a written-out backward with fewer ``E x C`` intermediates) instead of ``propagate``.
+      That step has first derivatives only (double backward raises). Message-passing hooks (e.g.
+      ``AttentionExplainer``), explain mode and ``torch.compile`` take ``propagate``, as do the other options.
 
     Args:
         in_channels (int or tuple): node feature size :math:`F_{in}`, or ``(F_src, F_dst)`` for bipartite input;
