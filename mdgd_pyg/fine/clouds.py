@@ -58,7 +58,7 @@ def pyramid_job(points: np.ndarray, scales: tuple[float, ...], max_points: int, 
 
     from mdgd_pyg.frontend.jobs import limit_threads
 
-    pts = np.asarray(points, dtype=np.float64)
+    pts = np.array(points, dtype=np.float64)  # a copy: Ray hands jobs read-only arrays, Open3D wants writeable
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     out = []
     with limit_threads(threads):
