@@ -12,6 +12,9 @@ Files (all poses scan->world; see :mod:`mdgd_pyg.geometry` for the conventions):
 ``merged.ply``     the registered scans in one cloud, voxel-downsampled, coloured by scan
 ``report.json``    per-pair overlap score, ICR, IPR, inliers, chosen/used flags; stage times; unplaced scans
 ``overview.png``   top and side views of the registered scans, coloured by scan
+``report.html``    one self-contained page (opens from disk): a 3D view of the merged cloud coloured by scan or by
+                   residual with the pose graph over it, per-scan and per-pair tables, stage times
+                   (:mod:`mdgd_pyg.report_html`)
 =================  ===============================================================================================
 
 The two views of ``overview.png`` are along the principal axes of the merged cloud (top: the two axes of largest
@@ -31,7 +34,7 @@ from mdgd_pyg.geometry import relative_pose, se3_apply
 
 __all__ = ["write_report", "scan_colors", "merged_cloud", "OUTPUT_FILES"]
 
-OUTPUT_FILES = ("poses.json", "poses.log", "graph.g2o", "merged.ply", "report.json", "overview.png")
+OUTPUT_FILES = ("poses.json", "poses.log", "graph.g2o", "merged.ply", "report.json", "overview.png", "report.html")
 
 
 _TAB10 = ("1f77b4 ff7f0e 2ca02c d62728 9467bd 8c564b e377c2 7f7f7f bcbd22 17becf").split()
@@ -115,6 +118,8 @@ def _report_dict(result) -> dict:
         "pairs": [p.as_dict(names) for p in result.pairs],
         "config": result.config.as_dict() if result.config is not None else None,
         "cache_dir": result.cache_dir,
+        **({"quality": result.quality} if getattr(result, "quality", None) else {}),
+        **({"fine": result.fine.summary()} if getattr(result, "fine", None) is not None else {}),
     }
 
 
@@ -248,8 +253,9 @@ def _name_g2o_vertices(path: Path, result) -> None:
     path.write_text("".join(out))
 
 
-def write_report(result, out_dir: str | Path, figure: bool = True) -> dict[str, Path]:
+def write_report(result, out_dir: str | Path, figure: bool = True, html: bool = True) -> dict[str, Path]:
     """Write the files listed in the module docstring into ``out_dir`` (created); returns ``{file name: path}``.
+    ``figure=False`` leaves out ``overview.png``, ``html=False`` ``report.html``.
 
     Raises:
         MdgdError: ``out_dir`` cannot be created or written.
@@ -284,6 +290,12 @@ def write_report(result, out_dir: str | Path, figure: bool = True) -> dict[str, 
             _overview(paths["overview.png"], result, merged)
         else:
             del paths["overview.png"]
+        if html:
+            from mdgd_pyg.report_html import write_html
+
+            write_html(paths["report.html"], result)
+        else:
+            del paths["report.html"]
     except OSError as err:
         raise MdgdError(f"{out}: cannot write the results ({err}); check the folder's permissions") from err
     return paths
