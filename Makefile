@@ -1,5 +1,6 @@
 # Set-up and the two commands the README opens with. Works on a fresh Debian/Ubuntu machine as root
-# (or with sudo): installs libusb-1.0-0 (Open3D imports it), makes .venv, installs the package with its extras.
+# (or with sudo): installs libusb-1.0-0 (Open3D imports it) and chromium (the browser tests/test_report_html.py
+# drives with playwright), makes .venv, installs the package with its extras.
 PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -10,6 +11,8 @@ SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 $(BIN)/mdgd: pyproject.toml
 	@ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0 || \
 	  ($(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq libusb-1.0-0 >/dev/null)
+	@command -v chromium >/dev/null || \
+	  ($(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq chromium >/dev/null)
 	@[ -x $(BIN)/python ] || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q torch==2.13.0

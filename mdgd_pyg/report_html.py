@@ -294,8 +294,14 @@ def _pair_rows(result) -> tuple[list[str], list[list]]:
     return header, rows
 
 
-def _quality_html(result) -> str:
+def _quality_html(result, shown: dict) -> str:
     parts = []
+    res = np.concatenate(shown["residual"]) if shown["scans"] else np.zeros(0)
+    ok = res[np.isfinite(res)]
+    if ok.size:
+        parts.append(f"<li>residual of the drawn points (the colours of the 3D view): median {_fmt(np.median(ok))}, "
+                     f"p90 {_fmt(np.percentile(ok, 90))} ({_fmt(100 * ok.size / res.size, 2)} % of them have another "
+                     f"scan within {_fmt(shown['radius'])})</li>")
     for key, label in (("crispness", "crispness (final poses)"), ("crispness_gt", "crispness (ground truth)")):
         q = (result.quality or {}).get(key)
         if q:
@@ -312,7 +318,7 @@ def _quality_html(result) -> str:
                      f"{html.escape(', '.join(_fmt(s) for s in fine.scales))}, {fine.iterations} steps accepted, "
                      f"{fine.rejected} rejected</li>")
         parts.extend(f"<li>{html.escape(str(n))}</li>" for n in fine.notes)
-    return "<ul>" + "".join(parts) + "</ul>" if parts else "<p>not computed</p>"
+    return "<ul>" + "".join(parts) + "</ul>" if parts else "<p>no residuals (fewer than two scans placed together)</p>"
 
 
 _SORT_JS = """
@@ -363,7 +369,7 @@ def render_html(result, max_points: int = HTML_MAX_POINTS) -> str:
     groups = sorted(set(np.asarray(result.component)[np.asarray(result.placed, dtype=bool)].tolist()))
     sh, srows = _scan_rows(result, shown)
     ph, prows = _pair_rows(result)
-    times = [[k, float(v)] for k, v in result.times.items()]
+    times = [[k, round(float(v), 3)] for k, v in result.times.items()]
     warn = "".join(f"<li>{html.escape(str(w))}</li>" for w in result.warnings) or "<li>none</li>"
     note = (f"{drawn} of the {shown['total']} points of the {len(shown['scans'])} scans of the largest group drawn "
             f"(a seeded random subset of each scan; merged.ply has the whole cloud). Residual: {shown['source']}; "
@@ -379,7 +385,7 @@ def render_html(result, max_points: int = HTML_MAX_POINTS) -> str:
         f"{_fmt(result.times.get('total'))} s" + (f"; not placed: {html.escape(', '.join(lost))}" if lost else "")
         + "</p>",
         plot, f'<p class="note">{html.escape(note)}</p>',
-        "<h2>Quality</h2>", _quality_html(result),
+        "<h2>Quality</h2>", _quality_html(result, shown),
         "<h2>Scans</h2>", '<div class="scroll">', _table("scans", sh, srows), "</div>",
         "<h2>Pairs</h2>", '<div class="scroll">',
         _table("pairs", ph, prows, "used: in the pose graph; flag: why not"), "</div>",

@@ -63,6 +63,7 @@ def add_common_options(p: argparse.ArgumentParser) -> None:
                         "clouds whose origin is not a viewpoint)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--no-figure", action="store_true", help="do not draw overview.png")
+    p.add_argument("--no-html", action="store_true", help="do not write report.html (the interactive page)")
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -125,7 +126,7 @@ def run_pipeline(inputs, args, command: str, **kwargs):
                 viewpoints="origin" if args.orient_normals else None, executor=executor,
                 cache=getattr(args, "cache_dir", None), **kwargs,
             )  # fmt: skip
-            files = write_report(result, args.out, figure=not args.no_figure)
+            files = write_report(result, args.out, figure=not args.no_figure, html=not args.no_html)
         finally:
             if executor is not None:
                 executor.close()
