@@ -123,6 +123,13 @@ def _report_dict(result) -> dict:
     }
 
 
+def _json_value(v):
+    """NumPy scalars and arrays (e.g. float32 numbers in ``result.fine.summary()``) as plain JSON values."""
+    if isinstance(v, np.generic | np.ndarray):
+        return v.tolist()
+    raise TypeError(f"{type(v).__name__} is not JSON serialisable")
+
+
 OVERVIEW_SIZE = (1200, 560)  # pixels of overview.png without its legend rows: two views of 580 x 480 at most
 _VIEW_W, _VIEW_H, _TOP, _MARGIN = 580, 480, 56, 13
 
@@ -285,7 +292,7 @@ def write_report(result, out_dir: str | Path, figure: bool = True, html: bool = 
         _name_g2o_vertices(paths["graph.g2o"], result)
         merged = merged_cloud(result)  # once, for the PLY and the figure
         write_ply(paths["merged.ply"], merged[0], merged[1])
-        paths["report.json"].write_text(json.dumps(_report_dict(result), indent=1))
+        paths["report.json"].write_text(json.dumps(_report_dict(result), indent=1, default=_json_value))
         if figure:
             _overview(paths["overview.png"], result, merged)
         else:

@@ -25,7 +25,7 @@ from mdgd_pyg.report import OUTPUT_FILES, scan_colors, write_report
 from mdgd_pyg.report_html import render_html, shown_points, write_html
 from mdgd_pyg.synth import demo_scene
 
-BROWSER_POINTS = 20000  # the browser test's page: the machinery is the same, software WebGL draws it faster
+BROWSER_POINTS = 8000  # the machinery of the full page; software WebGL (swiftshader) restyles fewer points faster
 
 
 @pytest.fixture(scope="module")
@@ -71,6 +71,15 @@ def test_write_report_writes_the_page_unless_told_not_to(demo_result, tmp_path):
     assert "report.html" not in files and not (tmp_path / "b" / "report.html").exists()
 
 
+def test_cli_no_html_flag():
+    from mdgd_pyg.cli import build_parser
+
+    parse = build_parser().parse_args
+    assert parse(["register", "a.ply", "--out", "o"]).no_html is False
+    assert parse(["register", "a.ply", "--out", "o", "--no-html"]).no_html is True
+    assert parse(["demo", "--no-html"]).no_html is True
+
+
 def test_page_is_self_contained_and_lists_every_scan_and_pair(demo_result, tmp_path):
     r = demo_result
     page = render_html(r)
@@ -106,7 +115,8 @@ def test_the_fine_stages_residuals_and_numbers_are_used(demo_result, tmp_path):
     rng = np.random.default_rng(0)
     pts = [np.asarray(p[::2], dtype=np.float32) for p in r.points]
     fine = FineResult(mode="joint", poses=r.poses, moved_deg=np.full(n, 0.25), moved=np.full(n, 0.004),
-                      status=["refined"] * n, pairs=[FinePair(0, 1, 0.61, 900, 0.0123, 0.0045, True)],
+                      status=["refined"] * n,
+                      pairs=[FinePair(0, 1, np.float32(0.61), 900, 0.0123, 0.0045, True)],  # float32 into the JSON
                       scales=(0.05, 0.025), points=pts, normals=pts,
                       residual=[rng.uniform(0, 0.01, len(p)).astype(np.float32) for p in pts])
     rf = dataclasses.replace(r, fine=fine, quality={"crispness": {"median": 0.0042, "p90": 0.011}})
@@ -195,6 +205,7 @@ def test_page_in_headless_chromium(browser, demo_result, tmp_path):
     page.wait_for_function("() => document.getElementById('cloud').data[0].marker.showscale === true")
     page.wait_for_timeout(300)
     after = _scan_coloured_pixels(page.locator("#cloud").screenshot(), cols)
+    print("scan-coloured pixels before / after the residual button:", before, after)
     assert after.sum() < before.sum() / 4, (before, after)  # recoloured by residual
     page.locator("#scans th").nth(9).click()  # sorting by a column keeps every row
     assert rows.count() == r.num_scans
