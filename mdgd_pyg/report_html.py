@@ -12,13 +12,12 @@ What is on it:
   not, and the fine stage's overlap / before / after for the pair when it has one); stage times, warnings and
   ``result.quality``.
 
-Residuals: the fine stage's own (``result.fine.points`` / ``residual``, at its finest scale) when it ran, else
-computed here with :func:`mdgd_pyg.metrics.crispness` on ``result.points`` (normals from Open3D) at a neighbour
-radius of the registration voxel. Size: at most ``max_points`` points are drawn (:data:`HTML_MAX_POINTS`, shared
-evenly between scans, a seeded random subset of each), coordinates and residuals as float32 typed arrays (base64
-in the page), plus plotly.js itself (about 4.8 MB) inline. When the scans have more points than that, the residuals
-are computed on the drawn subset with the radius grown by ``sqrt(points / drawn)`` (the subset's spacing), so that
-writing stays fast for 100 scans.
+Residuals: the fine stage's own (``result.fine.points`` / ``residual``: a sample of each scan at its finest scale)
+when it kept them, else computed here with :func:`mdgd_pyg.metrics.crispness` on ``result.points`` within the
+registration voxel (normals estimated where needed), measuring only the drawn points (``max_queries``) while every
+point serves as a neighbour. Size: at most ``max_points`` points are drawn (:data:`HTML_MAX_POINTS`, shared evenly
+between scans, a seeded random subset of each), coordinates and residuals as float32 typed arrays (base64 in the
+page), plus plotly.js itself (about 4.8 MB) inline.
 """
 
 from __future__ import annotations
@@ -59,14 +58,6 @@ def _share(sizes: list[int], budget: int) -> list[int]:
     return caps
 
 
-def _normals(points: np.ndarray, radius: float) -> np.ndarray:
-    import open3d as o3d
-
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
-    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=16))
-    return np.asarray(pc.normals)
-
-
 def _fine_clouds(result):
     """``(points, residual)`` of the fine stage when it kept them for every scan, else ``None``."""
     fine = result.fine
@@ -89,34 +80,34 @@ def shown_points(result, max_points: int = HTML_MAX_POINTS) -> dict:
     fine = _fine_clouds(result)
     src = fine[0] if fine is not None else result.points
     sizes = [len(src[i]) if use[i] else 0 for i in range(n)]
-    caps = _share(sizes, max_points)
-    rng = np.random.default_rng(0)
-    sel = {i: (np.arange(sizes[i]) if caps[i] >= sizes[i] else np.sort(rng.choice(sizes[i], caps[i], replace=False)))
-           for i in np.flatnonzero(use) if caps[i] > 0}  # fmt: skip
-    scans = sorted(sel)
-    local = {i: np.asarray(src[i], dtype=np.float64)[sel[i]] for i in scans}
     poses = np.asarray(result.poses, dtype=np.float64)
-    total, shown = sum(sizes), sum(len(s) for s in sel.values())
     radius = float(result.voxel_size)
-    if fine is not None:
-        residual = {i: np.asarray(fine[1][i], dtype=np.float64)[sel[i]] for i in scans}
-        source = "the fine stage's residuals at its finest scale"
-    elif len(scans) >= 2:
+    if fine is None and int(np.count_nonzero(np.asarray(sizes) > 0)) >= 2:
         from mdgd_pyg.metrics import crispness
 
-        radius *= max(1.0, math.sqrt(total / max(shown, 1)))
-        pts = [local.get(i, np.zeros((0, 3))) for i in range(n)]
-        nrm = [_normals(p, 2 * radius) if len(p) else np.zeros((0, 3)) for p in pts]
-        per_point = crispness(pts, nrm, poses, max_distance=radius, use=np.isin(np.arange(n), scans)).per_point
-        residual = {i: per_point[i] for i in scans}
-        source = (f"distance to the nearest other scan's tangent plane within {radius:.4g} (normals estimated by "
-                  f"Open3D), computed for this page on the drawn points")
+        # Every point of a scan is a neighbour; only the drawn ones (a seeded sample) are measured.
+        share = max(1, max_points // int(np.count_nonzero(np.asarray(sizes) > 0)))
+        c = crispness([np.asarray(p, dtype=np.float64) for p in result.points], None, poses, max_distance=radius,
+                      use=use & (np.asarray(sizes) > 0), max_queries=share, seed=0)
+        sel = {i: np.asarray(c.queried[i]) for i in range(n) if sizes[i] > 0}
+        residual = {i: c.per_point[i][sel[i]] for i in sel}
+        source = (f"distance to the nearest other scan's tangent plane within {radius:.4g} (the registration "
+                  f"voxel), computed for this page with metrics.crispness")
     else:
-        residual = {i: np.full(len(local[i]), np.nan) for i in scans}
-        source = "no residuals: fewer than two scans placed together"
-    world = {i: local[i] @ poses[i, :3, :3].T + poses[i, :3, 3] for i in scans}
+        caps = _share(sizes, max_points)
+        rng = np.random.default_rng(0)
+        sel = {i: np.arange(sizes[i]) if caps[i] >= sizes[i] else np.sort(rng.choice(sizes[i], caps[i], replace=False))
+               for i in range(n) if caps[i] > 0}
+        if fine is not None:
+            residual = {i: np.asarray(fine[1][i], dtype=np.float64)[sel[i]] for i in sel}
+            source = "the fine stage's residuals (a sample of each scan at its finest scale)"
+        else:
+            residual = {i: np.full(len(sel[i]), np.nan) for i in sel}
+            source = "no residuals: fewer than two scans placed together"
+    scans = sorted(sel)
+    world = {i: np.asarray(src[i], dtype=np.float64)[sel[i]] @ poses[i, :3, :3].T + poses[i, :3, 3] for i in scans}
     return {"scans": scans, "world": [world[i] for i in scans], "residual": [residual[i] for i in scans],
-            "total": total, "source": source, "radius": radius}
+            "total": sum(sizes), "source": source, "radius": radius}
 
 
 def _hex(rgb) -> str:

@@ -99,12 +99,16 @@ def test_page_is_self_contained_and_lists_every_scan_and_pair(demo_result, tmp_p
 
 
 def test_residuals_are_computed_when_the_fine_stage_kept_none(demo_result):
-    shown = shown_points(demo_result)
-    assert shown["radius"] == demo_result.voxel_size  # all points drawn: the registration voxel as the radius
+    r = dataclasses.replace(demo_result, fine=None)
+    shown = shown_points(r)
+    assert shown["radius"] == r.voxel_size and "crispness" in shown["source"]
+    drawn = [i for i in range(r.num_scans) if r.placed[i] and r.component[i] == 0]
+    assert [len(w) for w in shown["world"]] == [len(r.points[i]) for i in drawn]  # all fit under the cap
     res = np.concatenate(shown["residual"])
-    assert np.isfinite(res).mean() > 0.2 and np.nanmedian(res) < demo_result.voxel_size / 2
-    capped = shown_points(demo_result, max_points=10000)
-    assert sum(len(w) for w in capped["world"]) == 10000 and capped["radius"] > demo_result.voxel_size
+    assert np.isfinite(res).mean() > 0.2 and np.nanmedian(res) < r.voxel_size / 2
+    capped = shown_points(r, max_points=6000)
+    assert [len(w) for w in capped["world"]] == [1000] * len(drawn) and capped["radius"] == r.voxel_size
+    assert abs(np.nanmedian(np.concatenate(capped["residual"])) - np.nanmedian(res)) < 0.2 * np.nanmedian(res)
 
 
 def test_the_fine_stages_residuals_and_numbers_are_used(demo_result, tmp_path):
@@ -117,7 +121,7 @@ def test_the_fine_stages_residuals_and_numbers_are_used(demo_result, tmp_path):
     fine = FineResult(mode="joint", poses=r.poses, moved_deg=np.full(n, 0.25), moved=np.full(n, 0.004),
                       status=["refined"] * n,
                       pairs=[FinePair(0, 1, np.float32(0.61), 900, 0.0123, 0.0045, True)],  # float32 into the JSON
-                      scales=(0.05, 0.025), points=pts, normals=pts,
+                      scales=(0.05, 0.025), points=pts,
                       residual=[rng.uniform(0, 0.01, len(p)).astype(np.float32) for p in pts])
     rf = dataclasses.replace(r, fine=fine, quality={"crispness": {"median": 0.0042, "p90": 0.011}})
     page = render_html(rf)
