@@ -41,32 +41,39 @@ def fine_scales(voxel_size: float, spacing: float, levels: int = 4) -> tuple[flo
 
 @dataclass(frozen=True)
 class ScanPyramid:
-    """One scan at the fine stage's resolutions: ``points[l]`` ``(K_l, 3)`` float32 in the scan's frame, coarse to
-    fine, at ``scales``; ``radius``: half the diagonal of its bounding box. Normals are estimated where
-    correspondences land (:class:`mdgd_pyg.metrics.LazyNormals`): a few thousand points per scan, not all."""
+    """One scan at the fine stage's resolutions: ``points[l]``, ``normals[l]`` ``(K_l, 3)`` float32 in the scan's
+    frame (unit normals, signs arbitrary), coarse to fine, at ``scales``; ``radius``: half the diagonal of its
+    bounding box."""
 
     points: tuple[np.ndarray, ...]
+    normals: tuple[np.ndarray, ...]
     radius: float
     scales: tuple[float, ...] = ()
 
 
 def pyramid_job(points: np.ndarray, scales: tuple[float, ...], max_points: int, threads: int = 1) -> ScanPyramid:
-    """Voxel-down-sample ``points (K, 3)`` at each of ``scales`` (Open3D); each level keeps at most
-    ``max_points`` points (evenly, by a coarser voxel grid where the voxel gives more: a thinned level keeps its
-    spacing uniform)."""
+    """Voxel-down-sample ``points (K, 3)`` at each of ``scales`` and estimate normals from the 10 nearest
+    neighbours (Open3D); each level keeps at most ``max_points`` points (evenly, by a coarser voxel grid where the
+    voxel gives more: a thinned level keeps its spacing uniform).
+
+    Normals for every point: most of them receive a correspondence anyway, and Open3D's estimate took 0.13 s of
+    CPU for 37 k bunny points against 0.42 s for a NumPy PCA of the same neighbours (a radius search: 2-5x
+    slower)."""
     import open3d as o3d
 
     from mdgd_pyg.frontend.jobs import limit_threads
 
     pts = np.array(points, dtype=np.float64)  # a copy: Ray hands jobs read-only arrays, Open3D wants writeable
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-    out = []
+    out, nrm = [], []
     with limit_threads(threads):
         for s in scales:
             down = cloud.voxel_down_sample(s)
             k = len(down.points)
             if k > max_points:  # area ~ count * s^2: one coarser grid reaches max_points
                 down = cloud.voxel_down_sample(s * np.sqrt(k / max_points) * 1.02)
+            down.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(10))
             out.append(np.asarray(down.points, dtype=np.float32))
+            nrm.append(np.asarray(down.normals, dtype=np.float32))
     lo, hi = pts.min(0), pts.max(0)
-    return ScanPyramid(tuple(out), float(np.linalg.norm(hi - lo) / 2), tuple(float(s) for s in scales))
+    return ScanPyramid(tuple(out), tuple(nrm), float(np.linalg.norm(hi - lo) / 2), tuple(float(s) for s in scales))

@@ -47,8 +47,8 @@ class JointSettings:
 
     distance: correspondence distance. kernel: the Geman-McClure scale. samples, samples_fine: points per scan
     matched into each overlapping scan at the coarse levels and at the finest (the result's accuracy is set
-    there: on a generated object 500 random points per scan left 0.05 deg median pair error, 2000 even ones
-    0.03). iterations: at most, per level. min_corr: correspondences for a pair to count.
+    there: on a generated object 500 random points per scan left 0.047 deg median pair error, 1000 or 2000 even
+    ones 0.027 and 0.026). iterations: at most, per level. min_corr: correspondences for a pair to count.
     tol, tol_coarse: the finest / the coarser levels' convergence threshold on the largest step (rotation times
     scan radius, or translation): a coarse level only has to bring the next one into its basin.
     degenerate: a direction of a scan's normal equations whose eigenvalue is below this fraction of the largest
@@ -58,7 +58,7 @@ class JointSettings:
     distance: float = 2.0
     kernel: float = 1.0
     samples: int = 500
-    samples_fine: int = 2000
+    samples_fine: int = 1000
     iterations: int = 8
     min_corr: int = 30
     tol: float = 0.02
@@ -130,14 +130,11 @@ class _Level:
                  cache: dict | None = None, offset: float = 0.0):
         from scipy.spatial import cKDTree
 
-        from mdgd_pyg.metrics import LazyNormals
-
         self.pts = [p.points[level].astype(np.float64) for p in pyramids]
         cache = {} if cache is None else cache  # scan -> (tree, normals), shared with metrics.crispness
         for i in np.flatnonzero(active):
             if i not in cache:
-                tree = cKDTree(self.pts[i])
-                cache[i] = (tree, LazyNormals(tree, self.pts[i]))
+                cache[i] = (cKDTree(self.pts[i]), pyramids[i].normals[level].astype(np.float64))
         self.trees = {i: cache[i][0] for i in np.flatnonzero(active)}
         self.nrm = {i: cache[i][1] for i in np.flatnonzero(active)}
         rng = np.random.default_rng(seed + level)
@@ -170,6 +167,12 @@ class _Level:
         return _Corr(a, b, self.pts[a][k[hit]], self.nrm[a][k[hit]], q[hit])
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise ``a x b`` of ``(M, 3)`` arrays (``np.cross`` costs more in its axis handling than in the sums)."""
+    return np.stack((a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), 1)
+
+
 def _normal_equations(corrs: Sequence[_Corr], P: np.ndarray, n: int, c: float):
     """``H (6n, 6n)``, ``g (6n,)`` and the robust cost at ``P`` (left perturbations about the world origin)."""
     H = np.zeros((n, n, 6, 6))
@@ -183,8 +186,8 @@ def _normal_equations(corrs: Sequence[_Corr], P: np.ndarray, n: int, c: float):
         r = np.einsum("ij,ij->i", nw, xb - xa)
         w = _weight(r, c)
         cost += float(_rho(r, c).sum())
-        Ja = np.concatenate((np.cross(nw, xb - xa) - np.cross(xa, nw), -nw), 1)  # d r / d xi_a
-        Jb = np.concatenate((np.cross(xb, nw), nw), 1)  # d r / d xi_b
+        Ja = np.concatenate((_cross(nw, xb - xa) - _cross(xa, nw), -nw), 1)  # d r / d xi_a
+        Jb = np.concatenate((_cross(xb, nw), nw), 1)  # d r / d xi_b
         wJa, wJb = Ja * w[:, None], Jb * w[:, None]
         H[a, a] += Ja.T @ wJa
         H[b, b] += Jb.T @ wJb

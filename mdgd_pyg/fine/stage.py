@@ -55,11 +55,12 @@ def fine_registration(points: Sequence[np.ndarray], poses: np.ndarray, voxel_siz
     cache: dict = {}  # the finest level's trees and normals, for the crispness too
     res = joint_refine(pyramids, poses, scales, group, placed, roots, names, graph_pairs, cfg, cache)
     pts = [p.points[-1].astype(np.float64) for p in pyramids]
+    nrm = [p.normals[-1] for p in pyramids]
     main = placed & (group == 0)
     kw = dict(max_distance=voxel_size, use=main, max_queries=cfg.report_points, seed=cfg.seed, cache=cache)
-    before = crispness(pts, None, poses, **kw)
-    after = crispness(pts, None, res.poses, **kw)
-    gt = {} if ground_truth is None else crispness(pts, None, ground_truth, **kw).as_dict()
+    before = crispness(pts, nrm, poses, **kw)
+    after = crispness(pts, nrm, res.poses, **kw)
+    gt = {} if ground_truth is None else crispness(pts, nrm, ground_truth, **kw).as_dict()
     idx = [q if main[i] else q[:0] for i, q in enumerate(after.queried)]
     return replace(res, points=[p[k] for p, k in zip(pts, idx, strict=True)],
                    residual=[a[k] for a, k in zip(after.per_point, idx, strict=True)],
