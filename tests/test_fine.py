@@ -155,19 +155,19 @@ def test_crispness_measures_the_gap_between_two_copies_of_a_plane():
     assert crispness([p, p], [n, n], far, max_distance=0.05).n_points == 0
 
 
-def test_pipeline_modes():
+def test_pipeline_modes(object_scene):
     """``fine="joint"`` (the default) records the stage and the crispness; ``"pairwise"`` and ``"off"`` do not run
     it. The joint stage lands the scans closer than no fine stage and about as close as the pairwise one (on this
     smooth object both reach the noise floor: 0.27 and 0.21 mm median pair translation error)."""
     from mdgd_pyg.pipeline import register_scans
-    from mdgd_pyg.synth import generate_scene
 
-    s = generate_scene("object", 4, n_scans=6)
+    s, _ = object_scene
     kw = dict(voxel_size=s.voxel_size, max_keypoints=1500, progress=False, ground_truth=s.gt_poses,
               sync="hr-irls")
     joint = register_scans(list(s.scans), **kw)
     pair = register_scans(list(s.scans), fine="pairwise", **kw)
     off = register_scans(list(s.scans), fine="off", **kw)
+    assert (joint.component == 0).all()  # one frame, so pair errors mean something
     assert joint.config.fine == "joint" and "fine" in joint.times and joint.fine is not None
     assert "refine" in pair.times and pair.fine is None and not pair.quality
     assert "fine" not in off.times and "refine" not in off.times
