@@ -264,6 +264,10 @@ def write_report(result, out_dir: str | Path, figure: bool = True, html: bool = 
     """Write the files listed in the module docstring into ``out_dir`` (created); returns ``{file name: path}``.
     ``figure=False`` leaves out ``overview.png``, ``html=False`` ``report.html``.
 
+    The files are written into a hidden folder inside ``out_dir`` first and moved into place (``os.replace``) only
+    when all of them are written, so an interrupted run leaves the previous results whole (``--resume`` reads
+    them), never a mix of old and half-written files.
+
     Raises:
         MdgdError: ``out_dir`` cannot be created or written.
     """
@@ -277,10 +281,15 @@ def write_report(result, out_dir: str | Path, figure: bool = True, html: bool = 
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise MdgdError(f"{out}: cannot create the output folder ({err.strerror}); choose another --out") from err
-    paths = {name: out / name for name in OUTPUT_FILES}
+    import os
+    import shutil
+
+    tmp = out / f".writing-{os.getpid()}"
+    paths = {name: tmp / name for name in OUTPUT_FILES}
     placed = np.flatnonzero(result.placed)
     poses = np.asarray(result.poses, dtype=np.float64)
     try:
+        tmp.mkdir(exist_ok=True)
         write_poses_json(paths["poses.json"], [result.names[i] for i in placed], poses[placed])
         records = {
             (int(i), int(j)): relative_pose(poses[i], poses[j])
@@ -303,6 +312,12 @@ def write_report(result, out_dir: str | Path, figure: bool = True, html: bool = 
             write_html(paths["report.html"], result)
         else:
             del paths["report.html"]
+        for name, path in paths.items():
+            os.replace(path, out / name)
+        tmp.rmdir()
     except OSError as err:
         raise MdgdError(f"{out}: cannot write the results ({err}); check the folder's permissions") from err
-    return paths
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return {name: out / name for name in paths}

@@ -82,3 +82,28 @@ def test_overview_is_a_png_without_matplotlib(file_result, tmp_path):
     png = (out / "overview.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
     assert len(merged_cloud(file_result)[0]) > 1000
+
+
+def test_an_interrupted_write_leaves_the_previous_results_whole(file_result, tmp_path, monkeypatch):
+    """The files are moved into place only when all are written: a failure while writing the last one leaves the
+    earlier run's files as they were and no half-written folder behind."""
+    import mdgd_pyg.report_html as page
+    from mdgd_pyg.errors import MdgdError
+
+    from dataclasses import replace
+
+    result = file_result
+    first = write_report(result, tmp_path, figure=False, html=False)
+    before = {name: path.read_bytes() for name, path in first.items()}
+
+    def broken(path, result):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(page, "write_html", broken)
+    moved = result.poses.copy()
+    moved[:, :3, 3] += 1.0
+    result_moved = replace(result, poses=moved)
+    with pytest.raises(MdgdError, match="cannot write the results"):
+        write_report(result_moved, tmp_path, figure=False)
+    assert {name: (tmp_path / name).read_bytes() for name in before} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(before)
