@@ -42,8 +42,8 @@ def fine_scales(voxel_size: float, spacing: float, levels: int = 4) -> tuple[flo
 @dataclass(frozen=True)
 class ScanPyramid:
     """One scan at the fine stage's resolutions: ``points[l]``, ``normals[l]`` ``(K_l, 3)`` float32 in the scan's
-    frame (unit normals, signs arbitrary), coarse to fine, at ``scales``; ``radius``: half the diagonal of its
-    bounding box."""
+    frame (unit normals, signs arbitrary; ``None`` for a large level, estimated where needed), coarse to fine, at
+    ``scales``; ``radius``: half the diagonal of its bounding box."""
 
     points: tuple[np.ndarray, ...]
     normals: tuple[np.ndarray, ...]
@@ -51,14 +51,17 @@ class ScanPyramid:
     scales: tuple[float, ...] = ()
 
 
-def pyramid_job(points: np.ndarray, scales: tuple[float, ...], max_points: int, threads: int = 1) -> ScanPyramid:
-    """Voxel-down-sample ``points (K, 3)`` at each of ``scales`` and estimate normals from the 10 nearest
-    neighbours (Open3D); each level keeps at most ``max_points`` points (evenly, by a coarser voxel grid where the
-    voxel gives more: a thinned level keeps its spacing uniform).
+def pyramid_job(points: np.ndarray, scales: tuple[float, ...], max_points: int, threads: int = 1,
+                all_normals: int = 40000) -> ScanPyramid:
+    """Voxel-down-sample ``points (K, 3)`` at each of ``scales`` (Open3D): the finest level from the points, each
+    coarser one from the next finer level (cheaper; a centroid of centroids). A level keeps at most
+    ``max_points`` points (evenly, by a coarser voxel grid where the voxel gives more).
 
-    Normals for every point: most of them receive a correspondence anyway, and Open3D's estimate took 0.13 s of
-    CPU for 37 k bunny points against 0.42 s for a NumPy PCA of the same neighbours (a radius search: 2-5x
-    slower)."""
+    Normals (10 nearest neighbours, Open3D) of every point of the levels with at most ``all_normals`` points:
+    there most points receive a correspondence, and Open3D's estimate took 0.13 s of CPU for 37 k bunny points
+    against 0.42 s for a NumPy PCA of the same neighbours. Larger levels (a room-size fragment at its own 6 mm
+    spacing: about 300 k points) get ``None``: their normals are estimated where correspondences land
+    (:class:`mdgd_pyg.metrics.LazyNormals`, a few thousand points)."""
     import open3d as o3d
 
     from mdgd_pyg.frontend.jobs import limit_threads
@@ -67,13 +70,18 @@ def pyramid_job(points: np.ndarray, scales: tuple[float, ...], max_points: int, 
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     out, nrm = [], []
     with limit_threads(threads):
-        for s in scales:
+        for s in reversed(scales):  # fine to coarse
             down = cloud.voxel_down_sample(s)
             k = len(down.points)
             if k > max_points:  # area ~ count * s^2: one coarser grid reaches max_points
-                down = cloud.voxel_down_sample(s * np.sqrt(k / max_points) * 1.02)
-            down.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(10))
+                down = down.voxel_down_sample(s * np.sqrt(k / max_points) * 1.02)
             out.append(np.asarray(down.points, dtype=np.float32))
-            nrm.append(np.asarray(down.normals, dtype=np.float32))
+            if len(down.points) <= all_normals:
+                down.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(10))
+                nrm.append(np.asarray(down.normals, dtype=np.float32))
+            else:
+                nrm.append(None)
+            cloud = down
     lo, hi = pts.min(0), pts.max(0)
-    return ScanPyramid(tuple(out), tuple(nrm), float(np.linalg.norm(hi - lo) / 2), tuple(float(s) for s in scales))
+    return ScanPyramid(tuple(out[::-1]), tuple(nrm[::-1]), float(np.linalg.norm(hi - lo) / 2),
+                       tuple(float(s) for s in scales))

@@ -130,11 +130,14 @@ class _Level:
                  cache: dict | None = None, offset: float = 0.0):
         from scipy.spatial import cKDTree
 
+        from mdgd_pyg.metrics import LazyNormals
+
         self.pts = [p.points[level].astype(np.float64) for p in pyramids]
         cache = {} if cache is None else cache  # scan -> (tree, normals), shared with metrics.crispness
         for i in np.flatnonzero(active):
             if i not in cache:
-                cache[i] = (cKDTree(self.pts[i]), pyramids[i].normals[level].astype(np.float64))
+                tree, nrm = cKDTree(self.pts[i]), pyramids[i].normals[level]
+                cache[i] = (tree, LazyNormals(tree, self.pts[i]) if nrm is None else nrm.astype(np.float64))
         self.trees = {i: cache[i][0] for i in np.flatnonzero(active)}
         self.nrm = {i: cache[i][1] for i in np.flatnonzero(active)}
         rng = np.random.default_rng(seed + level)

@@ -15,7 +15,7 @@ from mdgd_pyg.fine.result import FineResult
 
 __all__ = ["MAX_POINTS", "gauge_roots", "fine_registration"]
 
-MAX_POINTS = 30000  # points per scan and level (the finest level is thinned evenly beyond it)
+MAX_POINTS = 100000  # points per scan and level (thinned evenly beyond it): a 3 x 3 m fragment at 1.4 cm
 
 
 def gauge_roots(poses: np.ndarray, group: np.ndarray, placed: np.ndarray) -> list[int]:
@@ -55,12 +55,11 @@ def fine_registration(points: Sequence[np.ndarray], poses: np.ndarray, voxel_siz
     cache: dict = {}  # the finest level's trees and normals, for the crispness too
     res = joint_refine(pyramids, poses, scales, group, placed, roots, names, graph_pairs, cfg, cache)
     pts = [p.points[-1].astype(np.float64) for p in pyramids]
-    nrm = [p.normals[-1] for p in pyramids]
     main = placed & (group == 0)
     kw = dict(max_distance=voxel_size, use=main, max_queries=cfg.report_points, seed=cfg.seed, cache=cache)
-    before = crispness(pts, nrm, poses, **kw)
-    after = crispness(pts, nrm, res.poses, **kw)
-    gt = {} if ground_truth is None else crispness(pts, nrm, ground_truth, **kw).as_dict()
+    before = crispness(pts, None, poses, **kw)  # normals from the cache the finest level filled
+    after = crispness(pts, None, res.poses, **kw)
+    gt = {} if ground_truth is None else crispness(pts, None, ground_truth, **kw).as_dict()
     idx = [q if main[i] else q[:0] for i, q in enumerate(after.queried)]
     return replace(res, points=[p[k] for p, k in zip(pts, idx, strict=True)],
                    residual=[a[k] for a, k in zip(after.per_point, idx, strict=True)],
