@@ -1,8 +1,21 @@
-"""Synthetic training scenes: procedural rooms and objects, a simulated depth sensor, SGHR GT overlap."""
+"""Synthetic scenes: procedural rooms and objects, simulated depth sensors (a turntable rig, a handheld RGB-D
+sequence), SGHR GT overlap."""
 
 from mdgd_pyg.synth.generate import SynthScene, demo_scene, generate_scene, suggest_voxel_size
 from mdgd_pyg.synth.overlap import overlap_matrix, voxel_downsample
-from mdgd_pyg.synth.scanner import OBJECT_SENSOR, ROOM_SENSOR, DepthSensor, ScanSet, scan_object, scan_room
+from mdgd_pyg.synth.scanner import (
+    KINECT_SENSOR,
+    OBJECT_SENSOR,
+    ROOM_SENSOR,
+    STRUCTURED_LIGHT_SENSOR,
+    DepthSensor,
+    RGBDSensor,
+    ScanSet,
+    scan_handheld,
+    scan_object,
+    scan_room,
+    scan_turntable,
+)
 from mdgd_pyg.synth.scenes import make_object, make_room
 
 __all__ = [
@@ -14,6 +27,11 @@ __all__ = [
     "make_object",
     "scan_room",
     "scan_object",
+    "scan_turntable",
+    "scan_handheld",
+    "RGBDSensor",
+    "KINECT_SENSOR",
+    "STRUCTURED_LIGHT_SENSOR",
     "DepthSensor",
     "ROOM_SENSOR",
     "OBJECT_SENSOR",

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 
 from mdgd_pyg.synth.overlap import overlap_matrix, voxel_downsample
-from mdgd_pyg.synth.scanner import scan_object, scan_room
+from mdgd_pyg.synth.scanner import scan_handheld, scan_object, scan_room, scan_turntable
 from mdgd_pyg.synth.scenes import make_object, make_room
 
 if TYPE_CHECKING:
@@ -21,13 +21,15 @@ if TYPE_CHECKING:
 
 __all__ = ["SynthScene", "generate_scene", "demo_scene", "suggest_voxel_size"]
 
-_KINDS = {"room": 0, "object": 1}
+_KINDS = {"room": 0, "object": 1, "turntable": 2, "handheld": 3}
 # The voxel sizes a scene may suggest (m): round values, so that FPFH radii (multiples of v) are round too.
 _VOXELS = {
     "room": (0.02, 0.025, 0.03, 0.04, 0.05),
     "object": (0.001, 0.0015, 0.002, 0.0025, 0.003, 0.004),
 }
-_DEFAULT_SCANS = {"room": (10, 16), "object": (8, 12)}
+_VOXELS["handheld"], _VOXELS["turntable"] = _VOXELS["room"], _VOXELS["object"]
+_DEFAULT_SCANS = {"room": (10, 16), "object": (8, 12), "turntable": (36, 36), "handheld": (40, 40)}
+_MESH = {"room": "room", "object": "object", "turntable": "object", "handheld": "room"}
 
 
 @dataclass
@@ -35,8 +37,8 @@ class SynthScene:
     """A synthetic multiview scene with ground truth.
 
     Attributes:
-        name: ``"synth_room_<seed>"`` or ``"synth_object_<seed>"``.
-        kind: ``"room"`` or ``"object"``.
+        name: ``"synth_<kind>_<seed>"``.
+        kind: ``"room"``, ``"object"``, ``"turntable"`` or ``"handheld"``.
         scans: ``N`` arrays ``(K_i, 3)`` float32, each in its own sensor frame: the sensor sits at the origin
             ``(0, 0, 0)`` of its scan (the viewpoint to orient normals towards).
         gt_poses: ``(N, 4, 4)`` float64 scan -> world poses ``P_i``.
@@ -82,33 +84,35 @@ def suggest_voxel_size(scans: list[np.ndarray], kind: str, target: int = 10_000)
     return float(cands[np.argmin(np.abs(np.log(cands / v_star)))])
 
 
-def generate_scene(kind: Literal["room", "object"], seed: int, n_scans: int | None = None, **scan_kwargs) -> SynthScene:
+def generate_scene(
+    kind: Literal["room", "object", "turntable", "handheld"], seed: int, n_scans: int | None = None, **scan_kwargs
+) -> SynthScene:
     """Build, scan and annotate one synthetic scene.
 
     Args:
-        kind: ``"room"`` (:func:`make_room` + :func:`scan_room`) or ``"object"`` (:func:`make_object` +
-            :func:`scan_object`).
+        kind: ``"room"`` (:func:`make_room` + :func:`scan_room`), ``"object"`` (:func:`make_object` +
+            :func:`scan_object`), ``"turntable"`` (:func:`make_object` + :func:`scan_turntable`: 36 views 10 deg
+            apart, a structured-light camera) or ``"handheld"`` (:func:`make_room` + :func:`scan_handheld`: 40
+            fragments of a Kinect-like RGB-D sequence with odometry drift inside each fragment).
         seed: non-negative integer; the same seed gives the same scene.
-        n_scans: number of scans; by default drawn from 10-16 (rooms) or 8-12 (objects).
+        n_scans: number of scans; by default drawn from 10-16 (rooms) or 8-12 (objects), 36 (turntable),
+            40 (handheld).
         **scan_kwargs: passed to the scanning function (e.g. ``sensor``, ``frames_per_scan``, ``sweep_deg``).
 
     Returns:
         a :class:`SynthScene`.
     """
     if kind not in _KINDS:
-        raise ValueError(f"kind must be 'room' or 'object', not {kind!r}")
+        raise ValueError(f"kind must be one of {', '.join(map(repr, _KINDS))}, not {kind!r}")
     mesh_ss, count_ss, scan_ss = np.random.SeedSequence([int(seed), _KINDS[kind]]).spawn(3)
     if n_scans is None:
         lo, hi = _DEFAULT_SCANS[kind]
         n_scans = int(np.random.default_rng(count_ss).integers(lo, hi + 1))
     if n_scans < 2:
         raise ValueError(f"a scene needs at least 2 scans, got n_scans={n_scans}")
-    if kind == "room":
-        mesh = make_room(np.random.default_rng(mesh_ss))
-        ss = scan_room(mesh, n_scans, np.random.default_rng(scan_ss), **scan_kwargs)
-    else:
-        mesh = make_object(np.random.default_rng(mesh_ss))
-        ss = scan_object(mesh, n_scans, np.random.default_rng(scan_ss), **scan_kwargs)
+    mesh = (make_room if _MESH[kind] == "room" else make_object)(np.random.default_rng(mesh_ss))
+    scan = {"room": scan_room, "object": scan_object, "turntable": scan_turntable, "handheld": scan_handheld}[kind]
+    ss = scan(mesh, n_scans, np.random.default_rng(scan_ss), **scan_kwargs)
     v = suggest_voxel_size(ss.scans, kind)
     O = overlap_matrix(ss.scans, ss.poses, v, 3.0 * v)
     return SynthScene(

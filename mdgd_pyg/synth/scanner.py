@@ -14,7 +14,8 @@ sensor
 * turns ``outlier_frac`` of the points into outliers whose depth is off by a factor in ``[0.8, 1.2]``
   (flying pixels, multipath).
 
-Trajectories:
+Trajectories (the turntable and handheld-sequence scenes, with the RGB-D noise model of :class:`RGBDSensor`, are at
+the end of the module: :func:`scan_turntable`, :func:`scan_handheld`):
 
 * :func:`scan_room`: a handheld walk. The camera moves on a smooth loop around the room centre at 1.2-1.7 m,
   looking roughly horizontally (pitch -6 to -23 deg) across the room, and turns about once over the
@@ -48,6 +49,12 @@ __all__ = [
     "capture",
     "scan_room",
     "scan_object",
+    "RGBDSensor",
+    "KINECT_SENSOR",
+    "STRUCTURED_LIGHT_SENSOR",
+    "capture_rgbd",
+    "scan_handheld",
+    "scan_turntable",
 ]
 
 
@@ -193,6 +200,39 @@ def _fuse(scene, sensor: DepthSensor, cams: list[np.ndarray], rng) -> tuple[np.n
     return np.concatenate(parts).astype(np.float32), ref
 
 
+def _walk(scene, mesh, s: np.ndarray, rng, sweep_deg, clearance: float, max_tries: int) -> list[np.ndarray]:
+    """Camera -> world poses of a handheld walk around a room at the walk times ``s`` in [0, 1] (see
+    :func:`scan_room`: a smooth loop at 1.2-1.7 m looking across the room, redrawn until it keeps ``clearance``)."""
+    import open3d as o3d
+
+    bb = mesh.get_axis_aligned_bounding_box()
+    lo, hi = np.asarray(bb.min_bound), np.asarray(bb.max_bound)
+    centre = (lo + hi) / 2
+    half = np.maximum((hi - lo)[:2] / 2 - 0.1, 0.5)
+    best, best_clear = None, -np.inf
+    for _ in range(max_tries):
+        radii = np.maximum(half - 1.0, 0.2) * rng.uniform(0.4, 1.0, 2)
+        sweep = math.radians(sweep_deg if sweep_deg is not None else rng.uniform(300, 420))
+        th = rng.uniform(0, 2 * np.pi) + sweep * s
+        xy = centre[:2] + np.stack([radii[0] * np.cos(th), radii[1] * np.sin(th)], 1)
+        xy += np.stack([_smooth_noise(rng, s, 0.15), _smooth_noise(rng, s, 0.15)], 1)
+        z = lo[2] + np.clip(rng.uniform(1.3, 1.6) + _smooth_noise(rng, s, 0.12), 1.2, 1.7)
+        # Look across the room, with a per-walk bias and a slow wobble.
+        yaw = th + np.pi + rng.uniform(-1.0, 1.0) + _smooth_noise(rng, s, 0.3)
+        pitch = -rng.uniform(0.1, 0.3) + _smooth_noise(rng, s, 0.1)
+        roll = _smooth_noise(rng, s, 0.04)
+        eye = np.concatenate([xy, z[:, None]], 1)
+        clear = float(scene.compute_distance(o3d.core.Tensor(eye.astype(np.float32))).numpy().min())
+        if clear > best_clear:
+            best, best_clear = (eye, yaw, pitch, roll), clear
+        if clear >= clearance:
+            break
+    eye, yaw, pitch, roll = best
+    fwd = np.stack([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)], 1)
+    cams = [look_at(e, e + f, roll=r) for e, f, r in zip(eye, fwd, roll, strict=True)]
+    return cams
+
+
 def scan_room(
     mesh: o3d.geometry.TriangleMesh,
     n_scans: int,
@@ -220,39 +260,12 @@ def scan_room(
     Returns:
         a :class:`ScanSet` of ``n_scans`` fragments.
     """
-    import open3d as o3d
-
     scene = raycaster(mesh)
-    bb = mesh.get_axis_aligned_bounding_box()
-    lo, hi = np.asarray(bb.min_bound), np.asarray(bb.max_bound)
-    centre = (lo + hi) / 2
-    half = np.maximum((hi - lo)[:2] / 2 - 0.1, 0.5)
     F = max(1, int(frames_per_scan))
     # Frame times in [0, 1]: the frames of fragment i span 60 % of its share of the walk.
     offsets = 0.6 * np.linspace(0, 1, F) if F > 1 else np.zeros(1)
     s = ((np.arange(n_scans)[:, None] + offsets[None, :]) / n_scans).reshape(-1)
-
-    best, best_clear = None, -np.inf
-    for _ in range(max_tries):
-        radii = np.maximum(half - 1.0, 0.2) * rng.uniform(0.4, 1.0, 2)
-        sweep = math.radians(sweep_deg if sweep_deg is not None else rng.uniform(300, 420))
-        th = rng.uniform(0, 2 * np.pi) + sweep * s
-        xy = centre[:2] + np.stack([radii[0] * np.cos(th), radii[1] * np.sin(th)], 1)
-        xy += np.stack([_smooth_noise(rng, s, 0.15), _smooth_noise(rng, s, 0.15)], 1)
-        z = lo[2] + np.clip(rng.uniform(1.3, 1.6) + _smooth_noise(rng, s, 0.12), 1.2, 1.7)
-        # Look across the room, with a per-walk bias and a slow wobble.
-        yaw = th + np.pi + rng.uniform(-1.0, 1.0) + _smooth_noise(rng, s, 0.3)
-        pitch = -rng.uniform(0.1, 0.3) + _smooth_noise(rng, s, 0.1)
-        roll = _smooth_noise(rng, s, 0.04)
-        eye = np.concatenate([xy, z[:, None]], 1)
-        clear = float(scene.compute_distance(o3d.core.Tensor(eye.astype(np.float32))).numpy().min())
-        if clear > best_clear:
-            best, best_clear = (eye, yaw, pitch, roll), clear
-        if clear >= clearance:
-            break
-    eye, yaw, pitch, roll = best
-    fwd = np.stack([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)], 1)
-    cams = [look_at(e, e + f, roll=r) for e, f, r in zip(eye, fwd, roll, strict=True)]
+    cams = _walk(scene, mesh, s, rng, sweep_deg, clearance, max_tries)
 
     scans, poses = [], []
     for i in range(n_scans):
@@ -292,4 +305,262 @@ def scan_object(
         P = look_at(eye, target, roll=rng.uniform(-0.2, 0.2))
         scans.append(capture(scene, sensor, P, rng))
         poses.append(P)
+    return ScanSet(scans, np.stack(poses))
+
+
+# ------------------------------------------------------------------------------------------------------------
+# A depth camera with a measured noise model: the turntable and handheld-sequence scenes
+# ------------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class RGBDSensor:
+    r"""A pinhole depth camera with the error model of real consumer depth sensors. Lengths in metres.
+
+    The depth image is ray cast like :class:`DepthSensor`, then, per pixel (incidence angle ``theta`` between the
+    ray and the surface normal):
+
+    * **grazing and random dropout**: as :class:`DepthSensor` (``grazing_cos``, ``dropout_frac``);
+    * **flying pixels**: a pixel whose 4-neighbourhood holds a depth jump larger than
+      ``edge_jump + edge_rel * z`` becomes, with probability ``flying_prob``, a mixture
+      ``(1 - a) z + a z_nb`` of its depth and the neighbour's across the jump (``a ~ U(0.1, 0.9)``): the
+      mixed returns real sensors give at depth discontinuities;
+    * **axial noise** (Nguyen, Izadi & Lovell 2012, Kinect v1):
+      ``sigma_z = axial[0] + axial[1] (z - axial[2])^2 + axial[3] / sqrt(z) * theta^2 / (pi/2 - theta)^2``;
+    * **lateral noise**: the pixel's back-projection moves by ``sigma_px = lateral[0] + lateral[1] * theta /
+      (pi/2 - theta)`` pixels in each image direction (Nguyen et al.: 0.8 + 0.035 theta / (pi/2 - theta));
+    * **quantisation**: of the disparity when ``disparity_step > 0`` (Kinect v1: ``d = fb / z`` rounded to
+      1/8 pixel, ``fb = focal_baseline`` px m, so the depth step grows as ``z^2 / (8 fb)``: 2.9 mm at 1 m), then
+      of the stored depth to ``depth_unit`` (the 1 mm of a 16-bit depth image);
+    * **outliers**: ``outlier_frac`` of the points get a depth off by a factor in ``[0.8, 1.2]``.
+
+    ``theta`` is clipped to 80 deg in the noise terms (the model's own range ends near 70-80 deg).
+    """
+
+    width: int = 320
+    height: int = 240
+    fov_deg: float = 57.0
+    min_range: float = 0.4
+    max_range: float = 4.0
+    axial: tuple[float, float, float, float] = (0.0012, 0.0019, 0.4, 0.0001)
+    lateral: tuple[float, float] = (0.8, 0.035)
+    disparity_step: float = 0.125
+    focal_baseline: float = 43.5
+    depth_unit: float = 0.001
+    flying_prob: float = 0.5
+    edge_jump: float = 0.02
+    edge_rel: float = 0.02
+    outlier_frac: float = 0.0005
+    dropout_frac: float = 0.01
+    grazing_cos: tuple[float, float] = (0.05, 0.2)
+
+    def intrinsics(self) -> np.ndarray:
+        """The (3, 3) pinhole matrix, principal point at the image centre."""
+        f = (self.width / 2) / math.tan(math.radians(self.fov_deg) / 2)
+        return np.array([[f, 0.0, self.width / 2], [0.0, f, self.height / 2], [0.0, 0.0, 1.0]])
+
+    def sigma_axial(self, z, theta=0.0) -> np.ndarray:
+        """Axial noise standard deviation (m) at depth ``z`` and incidence ``theta`` (radians)."""
+        a0, a2, z0, ath = self.axial
+        th = np.minimum(np.abs(np.asarray(theta, dtype=np.float64)), math.radians(80.0))
+        z = np.asarray(z, dtype=np.float64)
+        return a0 + a2 * (z - z0) ** 2 + ath / np.sqrt(z) * th**2 / (np.pi / 2 - th) ** 2
+
+
+#: A Kinect v1-like camera at QVGA (320 x 240, 57 deg): Nguyen et al.'s axial and lateral noise, 1/8-pixel
+#: disparity and 1 mm depth quantisation, flying pixels at depth edges.
+KINECT_SENSOR = RGBDSensor()
+#: A close-range structured-light scanner (0.15-1.2 m, 35 deg): axial ``0.1 mm + 0.8 mm (z - 0.2)^2``, 0.4 px
+#: lateral noise, 0.1 mm depth steps, fewer flying pixels.
+STRUCTURED_LIGHT_SENSOR = RGBDSensor(
+    width=320,
+    height=240,
+    fov_deg=35.0,
+    min_range=0.15,
+    max_range=1.2,
+    axial=(0.0001, 0.0008, 0.2, 0.00002),
+    lateral=(0.4, 0.02),
+    disparity_step=0.0,
+    depth_unit=0.0001,
+    flying_prob=0.2,
+    edge_jump=0.003,
+    edge_rel=0.01,
+    outlier_frac=0.0002,
+    dropout_frac=0.01,
+)
+
+
+def capture_rgbd(
+    scene: o3d.t.geometry.RaycastingScene,
+    sensor: RGBDSensor,
+    cam_to_world: np.ndarray,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """One depth frame of :class:`RGBDSensor` (its docstring lists the error model): ``(K, 3)`` float64 points
+    in the camera frame (OpenCV axes)."""
+    import open3d as o3d
+
+    H, W = sensor.height, sensor.width
+    K = sensor.intrinsics()
+    f = K[0, 0]
+    E = np.linalg.inv(cam_to_world)
+    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(o3d.core.Tensor(K), o3d.core.Tensor(E), W, H)
+    hit = scene.cast_rays(rays)
+    z = hit["t_hit"].numpy().reshape(H, W).astype(np.float64)
+    d = rays.numpy().reshape(H, W, 6)[..., 3:].astype(np.float64)
+    nrm = hit["primitive_normals"].numpy().reshape(H, W, 3).astype(np.float64)
+    ok = np.isfinite(z) & (z >= sensor.min_range) & (z <= sensor.max_range)
+    z = np.where(ok, z, np.nan)
+    cos = np.abs(np.einsum("hwk,hwk->hw", nrm, d)) / np.linalg.norm(d, axis=-1)
+    theta = np.arccos(np.clip(cos, 0.0, 1.0))
+
+    # Flying pixels: mix a depth with its neighbour's across a jump (only between two valid depths).
+    zf = z.copy()
+    if sensor.flying_prob > 0:
+        jump_best = np.zeros((H, W))
+        z_nb = np.full((H, W), np.nan)
+        for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+            nb = np.full((H, W), np.nan)
+            ys, yd = (slice(dy, H), slice(0, H - dy)) if dy >= 0 else (slice(0, H + dy), slice(-dy, H))
+            xs, xd = (slice(dx, W), slice(0, W - dx)) if dx >= 0 else (slice(0, W + dx), slice(-dx, W))
+            nb[yd, xd] = z[ys, xs]
+            with np.errstate(invalid="ignore"):
+                jump = np.abs(nb - z)
+                better = np.isfinite(jump) & (jump > jump_best)
+            jump_best[better], z_nb[better] = jump[better], nb[better]
+        edge = ok & (jump_best > sensor.edge_jump + sensor.edge_rel * np.nan_to_num(z))
+        fly = edge & (rng.random((H, W)) < sensor.flying_prob)
+        a = rng.uniform(0.1, 0.9, (H, W))
+        zf[fly] = (1 - a[fly]) * z[fly] + a[fly] * z_nb[fly]
+
+    c0, c1 = sensor.grazing_cos
+    keep = ok & (rng.random((H, W)) < np.clip((cos - c0) / (c1 - c0), 0.0, 1.0) * (1.0 - sensor.dropout_frac))
+    z, th, dc = zf[keep], theta[keep], (d @ E[:3, :3].T)[keep]  # camera-frame ray directions, unit z
+    z = z + rng.normal(size=len(z)) * sensor.sigma_axial(z, th)
+    if sensor.disparity_step > 0:
+        disp = np.round(sensor.focal_baseline / z / sensor.disparity_step) * sensor.disparity_step
+        z = sensor.focal_baseline / np.maximum(disp, sensor.disparity_step)
+    if sensor.depth_unit > 0:
+        z = np.round(z / sensor.depth_unit) * sensor.depth_unit
+    out = rng.random(len(z)) < sensor.outlier_frac
+    z[out] *= rng.uniform(0.8, 1.2, int(out.sum()))
+    thc = np.minimum(th, math.radians(80.0))
+    s_px = sensor.lateral[0] + sensor.lateral[1] * thc / (np.pi / 2 - thc)
+    uv = dc[:, :2] + rng.normal(size=(len(z), 2)) * (s_px / f)[:, None]
+    pts = np.concatenate([uv * z[:, None], z[:, None]], 1)
+    good = (z >= sensor.min_range) & (z <= sensor.max_range)
+    return pts[good]
+
+
+def _se3_exp_small(rng: np.random.Generator, sigma_rad: float, sigma_m: float) -> np.ndarray:
+    """A random rigid motion: rotation vector ~ N(0, sigma_rad^2 I), translation ~ N(0, sigma_m^2 I)."""
+    w = rng.normal(0.0, sigma_rad, 3)
+    a = float(np.linalg.norm(w))
+    Kx = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+    R = np.eye(3) if a < 1e-12 else np.eye(3) + math.sin(a) / a * Kx + (1 - math.cos(a)) / a**2 * Kx @ Kx
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, rng.normal(0.0, sigma_m, 3)
+    return T
+
+
+def _grid_mean(points: np.ndarray, voxel: float) -> np.ndarray:
+    """The mean of the points in each occupied voxel (Open3D's ``voxel_down_sample`` rule, up to the order of
+    the voxels): the averaging a TSDF fusion does, without its surface extraction."""
+    if voxel <= 0 or len(points) == 0:
+        return points
+    idx = np.floor(points / voxel).astype(np.int64)
+    idx -= idx.min(0)
+    dims = idx.max(0) + 1
+    key = (idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]
+    _, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    return np.stack([np.bincount(inv, weights=points[:, k], minlength=len(cnt)) for k in range(3)], 1) / cnt[:, None]
+
+
+def scan_handheld(
+    mesh: o3d.geometry.TriangleMesh,
+    n_fragments: int,
+    rng: np.random.Generator,
+    *,
+    sensor: RGBDSensor = KINECT_SENSOR,
+    frames_per_fragment: int = 5,
+    span: float = 0.8,
+    drift_deg: float = 0.1,
+    drift_m: float = 0.002,
+    fuse_voxel: float = 0.006,
+    sweep_deg: float | None = None,
+    clearance: float = 0.3,
+    max_tries: int = 30,
+) -> ScanSet:
+    """A handheld RGB-D sequence of a room, cut into fragments the way 3DMatch's are.
+
+    The camera walks the loop of :func:`scan_room` (1.2-1.7 m high, looking across the room, turning 300-420
+    deg over the sequence by default). Fragment ``i`` fuses ``frames_per_fragment`` frames of
+    :func:`capture_rgbd` taken over ``span`` of its share of the walk (so consecutive fragments overlap
+    strongly and fragments far apart in the sequence see other walls), in the frame of its **first** frame,
+    which is also its ground-truth pose. The frames are placed by a simulated odometry that drifts: frame
+    ``k`` is put at ``C_0^{-1} C_k D_k`` with ``D_k = D_{k-1} exp(xi_k)``, ``xi_k`` a random motion of
+    ``drift_deg`` / ``drift_m`` standard deviation per axis and frame (``D_0 = I``), so a fragment is slightly
+    warped against the truth, as real fragments are. The points are then averaged per ``fuse_voxel`` voxel (6 mm,
+    the point spacing of the 3DMatch fragments; 0 keeps every point).
+
+    Returns:
+        a :class:`ScanSet` of ``n_fragments`` fragments (float32, fragment frame) and their GT poses.
+    """
+    scene = raycaster(mesh)
+    F = max(1, int(frames_per_fragment))
+    offsets = span * np.linspace(0, 1, F) if F > 1 else np.zeros(1)
+    s = ((np.arange(n_fragments)[:, None] + offsets[None, :]) / n_fragments).reshape(-1)
+    cams = _walk(scene, mesh, s, rng, sweep_deg, clearance, max_tries)
+    scans, poses = [], []
+    for i in range(n_fragments):
+        frames = cams[i * F : (i + 1) * F]
+        ref_inv = np.linalg.inv(frames[0])
+        D = np.eye(4)
+        parts = []
+        for k, C in enumerate(frames):
+            if k:
+                D = D @ _se3_exp_small(rng, math.radians(drift_deg), drift_m)
+            T = ref_inv @ C @ D
+            p = capture_rgbd(scene, sensor, C, rng)
+            parts.append(p @ T[:3, :3].T + T[:3, 3])
+        scans.append(_grid_mean(np.concatenate(parts), fuse_voxel).astype(np.float32))
+        poses.append(frames[0])
+    return ScanSet(scans, np.stack(poses))
+
+
+def scan_turntable(
+    mesh: o3d.geometry.TriangleMesh,
+    n_scans: int = 36,
+    rng: np.random.Generator | None = None,
+    *,
+    sensor: RGBDSensor = STRUCTURED_LIGHT_SENSOR,
+    elevation_deg: float = 20.0,
+    second_ring_deg: float | None = None,
+    distance: float = 2.5,
+) -> ScanSet:
+    """An object on a turntable, seen by a fixed close-range camera: views on a circle at equal azimuth steps.
+
+    With one ring the ``n_scans`` views are ``360 / n_scans`` deg apart (10 deg for 36) at ``elevation_deg``;
+    with ``second_ring_deg`` the first half of the views is that ring and the second half another ring at that
+    elevation, its azimuths shifted by half a step. The camera sits ``distance`` object sizes from the centre of
+    the object's bounding box and looks at it (a rig: no jitter). Views are in turntable order; each scan is in
+    its sensor frame, its GT pose the camera pose in the object's frame.
+    """
+    rng = np.random.default_rng() if rng is None else rng
+    scene = raycaster(mesh)
+    bb = mesh.get_axis_aligned_bounding_box()
+    lo, hi = np.asarray(bb.min_bound), np.asarray(bb.max_bound)
+    centre, size = (lo + hi) / 2, float((hi - lo).max())
+    rings = [(elevation_deg, 0.0)] if second_ring_deg is None else [(elevation_deg, 0.0), (second_ring_deg, 0.5)]
+    counts = [n_scans] if len(rings) == 1 else [n_scans - n_scans // 2, n_scans // 2]
+    az0 = rng.uniform(0, 2 * np.pi)
+    scans, poses = [], []
+    for (el, shift), m in zip(rings, counts, strict=True):
+        e = math.radians(el)
+        for k in range(m):
+            a = az0 + 2 * np.pi * (k + shift) / m
+            eye = centre + distance * size * np.array([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a),
+                                                       math.sin(e)])
+            P = look_at(eye, centre)
+            scans.append(capture_rgbd(scene, sensor, P, rng).astype(np.float32))
+            poses.append(P)
     return ScanSet(scans, np.stack(poses))
