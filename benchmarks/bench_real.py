@@ -11,6 +11,13 @@ every pair (mutual filter, 1.5v, point-to-point, 3 points, edge-length + distanc
 uncertain loop closures (information from ``get_information_matrix_from_point_clouds``), and ``global_optimization``
 (Levenberg-Marquardt, line process, 1.5v, edge_prune_threshold 0.25, reference node 0).
 
+GT-ICP floor (one row per data set, ``gt_floor.gt_icp_floor``): point-to-plane ICP of every pair started at the GT
+relative pose, at twice the data's point spacing (12 mm kitchen, 1 mm bunny; levels 2v then v, correspondence distance
+2 voxels): the same re/te columns, no RR, over the pairs with GT overlap >= 0.3 (SGHR overlap at 2.5 cm kitchen /
+1.5 mm bunny, radius 3 voxels; as ``bench_fine.py``): ICP of a pair that barely overlaps slides off the GT and says
+nothing about it. It is how far the best geometric alignment sits from the GT, the floor of what a geometric method
+can show against that GT.
+
 Run:  .venv/bin/python benchmarks/bench_real.py [--seeds 0 1 2] [--only kitchen|bunny] [--skip-open3d]
 """
 
@@ -23,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # gt_floor, next to this file
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
@@ -129,6 +137,34 @@ def bunny_metrics(poses: np.ndarray, gt: np.ndarray) -> dict[str, float]:
             "re_mean": float(np.nanmean(re)), "te_median": float(np.nanmedian(te)), "te_mean": float(np.nanmean(te))}
 
 
+def floor_metrics(paths, gt: np.ndarray, metrics_of_errors, overlap_voxel: float):
+    """The GT-ICP floor on the pairs with GT overlap >= 0.3 (module docstring): ``(metrics, times, label)``."""
+    from gt_floor import data_spacing, gt_icp_floor, gt_overlap, overlapping_pairs
+
+    from mdgd_pyg.io.scans import read_scan
+
+    scans = [read_scan(p) for p in paths]
+    voxel = 2.0 * float(np.median([data_spacing(x, 5000) for x in scans[:: max(1, len(scans) // 3)]]))
+    pairs = overlapping_pairs(gt_overlap(scans, gt, overlap_voxel), 0.3)
+    f = gt_icp_floor(scans, gt, pairs, voxel, scales=(2.0, 1.0))
+    m = metrics_of_errors(f["re_deg"], f["te"])
+    label = f"GT-ICP floor (v={voxel * 1000:.3g} mm, {len(pairs)} pairs with GT overlap >= 0.3)"
+    return m, {"floor": float(f["seconds"]), "total": float(f["seconds"])}, label
+
+
+def kitchen_error_metrics(re: np.ndarray, te: np.ndarray) -> dict[str, float]:
+    """:func:`kitchen_metrics`' keys from per-pair errors (no poses: no RR)."""
+    return {"RR": np.nan, "RR_pairs": 0, "re_mean": np.nanmean(re), "re_max": np.nanmax(re),
+            "te_mean": np.nanmean(te), "te_max": np.nanmax(te)}
+
+
+def bunny_error_metrics(re: np.ndarray, te: np.ndarray) -> dict[str, float]:
+    """:func:`bunny_metrics`' keys from per-pair errors."""
+    ok = (re <= 2.0) & (te <= 0.002)
+    return {"within_2deg_2mm": float(np.mean(ok)), "re_median": float(np.nanmedian(re)),
+            "re_mean": float(np.nanmean(re)), "te_median": float(np.nanmedian(te)), "te_mean": float(np.nanmean(te))}
+
+
 def run_mdgd(paths, voxel, seed, **kw):
     """``register_scans`` with the library defaults (normals toward each scan's origin) and ``kw``."""
     from mdgd_pyg.pipeline import register_scans
@@ -149,6 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--only", choices=("kitchen", "bunny"), default=None)
     ap.add_argument("--skip-open3d", action="store_true")
+    ap.add_argument("--skip-floor", action="store_true", help="leave out the GT-ICP floor rows")
     ap.add_argument("--kitchen-voxel", type=float, default=None, help="mdgd voxel on the kitchen (default: auto)")
     ap.add_argument("--bunny-voxel", type=float, default=None, help="mdgd voxel on the bunny (default: auto)")
     args = ap.parse_args(argv)
@@ -164,6 +201,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.only in (None, "kitchen"):
         kf = load_kitchen_fragments(DATA / "3dmatch_redkitchen_frag0-5")
         logs = kitchen_logs()
+        if not args.skip_floor:
+            m, t, label = floor_metrics(kf.paths, kf.gt_poses, kitchen_error_metrics, 0.025)
+            rows.append(("kitchen", "-", label, m, t))
         for seed in args.seeds:
             P, t, res = run_mdgd(kf.paths, args.kitchen_voxel, seed)
             rows.append(("kitchen", seed, f"mdgd (v={res.voxel_size:.3g})", kitchen_metrics(P, kf.gt_poses, logs), t))
@@ -172,6 +212,9 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append(("kitchen", seed, "open3d multiway (v=0.05)", kitchen_metrics(P, kf.gt_poses, logs), t))
     if args.only in (None, "bunny"):
         bn = load_bunny(DATA / "stanford_bunny")
+        if not args.skip_floor:
+            m, t, label = floor_metrics(bn.paths, bn.gt_poses, bunny_error_metrics, 0.0015)
+            rows.append(("bunny", "-", label, m, t))
         for seed in args.seeds:
             P, t, res = run_mdgd(bn.paths, args.bunny_voxel, seed)
             rows.append(("bunny", seed, f"mdgd (v={res.voxel_size:.3g})", bunny_metrics(P, bn.gt_poses), t))

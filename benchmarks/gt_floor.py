@@ -75,7 +75,7 @@ def gt_icp_floor(
     *,
     distance_voxels: float = 2.0,
     scales: Sequence[float] = FLOOR_SCALES,
-    max_iterations: int = 50,
+    max_iterations: int = 30,
 ) -> dict[str, np.ndarray]:
     """Point-to-plane ICP of each pair started at the GT relative pose, and how far it moves it.
 
@@ -83,8 +83,8 @@ def gt_icp_floor(
     ``scales`` (default 4, 2, 1: coarse to fine, each level started at the previous level's result, the first
     at ``T_ij = P_i^-1 P_j``), normals by PCA on a hybrid search of radius ``3 s voxel`` / 30 neighbours, and
     Open3D ``registration_icp`` point-to-plane (source ``j``, target ``i``) with maximum correspondence distance
-    ``distance_voxels * s * voxel`` (2 voxels) and at most ``max_iterations`` iterations (relative fitness and
-    RMSE 1e-6). ``voxel`` should be the data's own point spacing (:func:`data_spacing`), or a little above it.
+    ``distance_voxels * s * voxel`` (2 voxels) and at most ``max_iterations`` iterations (30; relative fitness
+    and RMSE 1e-5). ``voxel`` should be the data's own point spacing (:func:`data_spacing`), or a little above it.
     Open3D's ICP is reproducible with one thread only: run with ``OMP_NUM_THREADS=1``.
 
     Args:
@@ -117,7 +117,7 @@ def gt_icp_floor(
 
     used = sorted({int(k) for k in pairs.reshape(-1)})
     out = {name: np.full(len(pairs), np.nan) for name in ("re_deg", "te", "fitness", "rmse")}
-    criteria = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=max_iterations)
+    criteria = reg.ICPConvergenceCriteria(relative_fitness=1e-5, relative_rmse=1e-5, max_iteration=max_iterations)
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         for k, (i, j) in enumerate(pairs):
             G = np.linalg.inv(gt_poses[i]) @ gt_poses[j]
