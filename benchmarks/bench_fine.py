@@ -22,7 +22,8 @@ Times: total seconds per method; the fine stage's seconds are ``result.times["fi
 ``result.times["refine"]`` (pairwise) and its share of mdgd's total.
 
 Run:  OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_fine.py [--only kitchen bunny turntable handheld]
-      [--seeds 0] [--scene-seed 0] [--skip-open3d] [--out benchmarks/results/fine.md]
+      [--seeds 0] [--scene-seed 0] [--fine off pairwise joint] [--n-scans N] [--skip-open3d]
+      [--out benchmarks/results/fine.md]
 """
 
 from __future__ import annotations
@@ -95,7 +96,7 @@ def summarise(re: np.ndarray, te: np.ndarray, ok_m: float, unit: float) -> dict:
                 te_max=float(np.max(t)) * unit, ok=float(np.mean(ok)), n=len(re))
 
 
-def run_dataset(d: dict, seeds: list[int], skip_open3d: bool, log) -> list[dict]:
+def run_dataset(d: dict, seeds: list[int], skip_open3d: bool, log, modes=FINE) -> list[dict]:
     from bench_real import run_mdgd
 
     rows = []
@@ -106,7 +107,7 @@ def run_dataset(d: dict, seeds: list[int], skip_open3d: bool, log) -> list[dict]
                      fine=None, **summarise(f["re_deg"], f["te"], d["ok_m"], d["unit"])))
     log(rows[-1])
     for seed in seeds:
-        for mode in FINE:
+        for mode in modes:
             if mode == "joint" and importlib.util.find_spec("mdgd_pyg.fine") is None:  # saves a run that is off's
                 msg = "no mdgd_pyg.fine module: the joint stage is not merged yet"
                 print(f"{d['name']} seed {seed}: fine='joint' skipped: {msg}", flush=True)
@@ -180,6 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0], help="pipeline / RANSAC seeds")
     ap.add_argument("--scene-seed", type=int, default=0, help="seed of the generated scenes")
     ap.add_argument("--n-scans", type=int, default=None, help="scans of the generated scenes (default 36 / 40)")
+    ap.add_argument("--fine", nargs="+", choices=FINE, default=list(FINE), help="mdgd fine modes to run")
     ap.add_argument("--skip-open3d", action="store_true")
     ap.add_argument("--out", type=Path, default=None, help="write the tables here (e.g. benchmarks/results/fine.md)")
     args = ap.parse_args(argv)
@@ -222,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
             d = load_dataset(name, args.scene_seed, Path(tmp), args.n_scans)
             print(f"  {len(d['paths'])} scans, {len(d['pairs'])} scored pairs, spacing {d['spacing']:.4g}"
                   + (f", generated in {d['generate_s']:.1f} s" if d["generate_s"] is not None else ""), flush=True)
-            rows = run_dataset(d, args.seeds, args.skip_open3d, log)
+            rows = run_dataset(d, args.seeds, args.skip_open3d, log, args.fine)
             sections += table(d, rows)
             print("\n".join(table(d, rows)), flush=True)
             write(partial=name != args.only[-1])
