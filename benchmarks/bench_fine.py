@@ -22,7 +22,7 @@ Times: total seconds per method; the fine stage's seconds are ``result.times["fi
 ``result.times["refine"]`` (pairwise) and its share of mdgd's total.
 
 Run:  OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_fine.py [--only kitchen bunny turntable handheld]
-      [--seeds 0] [--scene-seed 0] [--fine off pairwise joint] [--n-scans N] [--skip-open3d]
+      [--seeds 0] [--scene-seed 0] [--fine off pairwise joint] [--n-scans N] [--skip-open3d] [--skip-floor]
       [--out benchmarks/results/fine.md]
 """
 
@@ -96,16 +96,17 @@ def summarise(re: np.ndarray, te: np.ndarray, ok_m: float, unit: float) -> dict:
                 te_max=float(np.max(t)) * unit, ok=float(np.mean(ok)), n=len(re))
 
 
-def run_dataset(d: dict, seeds: list[int], skip_open3d: bool, log, modes=FINE) -> list[dict]:
+def run_dataset(d: dict, seeds: list[int], skip_open3d: bool, log, modes=FINE, skip_floor=False) -> list[dict]:
     from bench_real import run_mdgd
 
     rows = []
     pairs = d["pairs"]
     floor_voxel = 2.0 * d["spacing"]
-    f = gt_icp_floor(d["scans"], d["gt"], pairs, floor_voxel, scales=(2.0, 1.0))
-    rows.append(dict(method=f"GT-ICP floor (v={floor_voxel * 1000:.3g} mm)", seed="-", total=float(f["seconds"]),
-                     fine=None, **summarise(f["re_deg"], f["te"], d["ok_m"], d["unit"])))
-    log(rows[-1])
+    if not skip_floor:
+        f = gt_icp_floor(d["scans"], d["gt"], pairs, floor_voxel, scales=(2.0, 1.0))
+        rows.append(dict(method=f"GT-ICP floor (v={floor_voxel * 1000:.3g} mm)", mode="floor", seed="-",
+                         total=float(f["seconds"]), fine=None, **summarise(f["re_deg"], f["te"], d["ok_m"], d["unit"])))
+        log(rows[-1])
     for seed in seeds:
         for mode in modes:
             if mode == "joint" and importlib.util.find_spec("mdgd_pyg.fine") is None:  # saves a run that is off's
@@ -157,7 +158,7 @@ def table(d: dict, rows: list[dict]) -> list[str]:
         share = "—" if r["fine"] is None else f"{r['fine'] / r['total']:.0%}"
         out.append(f"| {r['method']} | {r['seed']} | {r['re_med']:.3f} | {r['re_max']:.2f} | {r['te_med']:.2f} | "
                    f"{r['te_max']:.1f} | {r['ok']:.2f} | {r['total']:.1f} | {fine} | {share} |")
-    floor = rows[0]
+    floor = next((q for q in rows if q.get("mode") == "floor"), None)
     lines = ["", "| mdgd fine | seed | re med / floor | te med / floor | re med / Open3D | te med / Open3D | "
              "ok − Open3D | Open3D s / ours s |", "|---|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -168,8 +169,9 @@ def table(d: dict, rows: list[dict]) -> list[str]:
         def ratio(a, b):
             return f"{a / b:.2f}" if b > 0 and np.isfinite(a) and np.isfinite(b) else "—"
 
-        lines.append(f"| {r['mode']} | {r['seed']} | {ratio(r['re_med'], floor['re_med'])} | "
-                     f"{ratio(r['te_med'], floor['te_med'])} | "
+        lines.append(f"| {r['mode']} | {r['seed']} | "
+                     + (f"{ratio(r['re_med'], floor['re_med'])} | {ratio(r['te_med'], floor['te_med'])} | "
+                        if floor else "— | — | ")
                      + (f"{ratio(r['re_med'], o3['re_med'])} | {ratio(r['te_med'], o3['te_med'])} | "
                         f"{r['ok'] - o3['ok']:+.2f} | {ratio(o3['total'], r['total'])} |" if o3 else "— | — | — | — |"))
     return out + lines + [""]
@@ -183,6 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n-scans", type=int, default=None, help="scans of the generated scenes (default 36 / 40)")
     ap.add_argument("--fine", nargs="+", choices=FINE, default=list(FINE), help="mdgd fine modes to run")
     ap.add_argument("--skip-open3d", action="store_true")
+    ap.add_argument("--skip-floor", action="store_true", help="leave out the GT-ICP floor row")
     ap.add_argument("--out", type=Path, default=None, help="write the tables here (e.g. benchmarks/results/fine.md)")
     args = ap.parse_args(argv)
     if {"kitchen", "bunny"} & set(args.only) and not DATA.is_dir():
@@ -224,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
             d = load_dataset(name, args.scene_seed, Path(tmp), args.n_scans)
             print(f"  {len(d['paths'])} scans, {len(d['pairs'])} scored pairs, spacing {d['spacing']:.4g}"
                   + (f", generated in {d['generate_s']:.1f} s" if d["generate_s"] is not None else ""), flush=True)
-            rows = run_dataset(d, args.seeds, args.skip_open3d, log, args.fine)
+            rows = run_dataset(d, args.seeds, args.skip_open3d, log, args.fine, args.skip_floor)
             sections += table(d, rows)
             print("\n".join(table(d, rows)), flush=True)
             write(partial=name != args.only[-1])
