@@ -47,7 +47,7 @@ from bench_real import DATA, open3d_multiway  # noqa: E402
 from gt_floor import gt_icp_floor, gt_overlap, overlapping_pairs, pair_errors  # noqa: E402
 
 DATASETS = ("kitchen", "bunny", "turntable", "handheld")
-FINE = ("off", "pairwise", "joint")
+FINE = ("off", "pairwise", "joint", "posegraph")  # posegraph: fine="off", then posegraph_fine.py (opt-in: slow)
 MIN_OVERLAP = 0.3
 ROOM = dict(overlap_voxel=0.025, ok_m=0.01, o3d_voxel=0.05, unit=1000.0)
 OBJECT = dict(overlap_voxel=0.0015, ok_m=0.002, o3d_voxel=0.003, unit=1000.0)
@@ -115,7 +115,17 @@ def run_dataset(d: dict, seeds: list[int], skip_open3d: bool, log, modes=FINE, s
                 rows.append(dict(method="mdgd fine=joint", seed=seed, skipped=msg))
                 continue
             try:
-                P, t, res = run_mdgd(d["paths"], None, seed, fine=mode)
+                if mode == "posegraph":  # the alternative the issue asks to measure, from the synchronised poses
+                    from posegraph_fine import posegraph_fine
+
+                    P0, t, res = run_mdgd(d["paths"], None, seed, fine="off")
+                    root = int(np.argmin(np.abs(np.nan_to_num(P0, nan=9.0) - np.eye(4)).sum((1, 2))))
+                    P, pg_s = posegraph_fine(d["scans"], np.where(np.isfinite(P0), P0, np.eye(4)), res.voxel_size,
+                                             root)
+                    P[~res.placed] = np.nan
+                    t = {**t, "fine": pg_s, "total": t["total"] + pg_s}
+                else:
+                    P, t, res = run_mdgd(d["paths"], None, seed, fine=mode)
             except Exception as err:  # joint is not merged yet; anything else is a bug worth seeing too
                 msg = f"{d['name']} seed {seed}: fine={mode!r} skipped: {type(err).__name__}: {err}"
                 print(msg, flush=True)
@@ -130,7 +140,11 @@ def run_dataset(d: dict, seeds: list[int], skip_open3d: bool, log, modes=FINE, s
                 continue
             re, te = pair_errors(P, d["gt"], pairs)
             fine_s = t.get("fine", t.get("refine", 0.0)) if mode != "off" else 0.0
-            rows.append(dict(method=f"mdgd fine={mode} (v={res.voxel_size * 1000:.3g} mm)", mode=mode, seed=seed,
+            if mode == "posegraph":
+                mode_label = "posegraph (Open3D pose graph of ICP edges, re-associated)"
+            else:
+                mode_label = f"fine={mode}"
+            rows.append(dict(method=f"mdgd {mode_label} (v={res.voxel_size * 1000:.3g} mm)", mode=mode, seed=seed,
                              total=t["total"], fine=fine_s, **summarise(re, te, d["ok_m"], d["unit"])))
             log(rows[-1])
         if not skip_open3d:
@@ -183,7 +197,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0], help="pipeline / RANSAC seeds")
     ap.add_argument("--scene-seed", type=int, default=0, help="seed of the generated scenes")
     ap.add_argument("--n-scans", type=int, default=None, help="scans of the generated scenes (default 36 / 40)")
-    ap.add_argument("--fine", nargs="+", choices=FINE, default=list(FINE), help="mdgd fine modes to run")
+    ap.add_argument("--fine", nargs="+", choices=FINE, default=list(FINE[:3]),
+                    help="mdgd fine modes to run (posegraph: the Open3D alternative from fine=off's poses; slow)")
     ap.add_argument("--skip-open3d", action="store_true")
     ap.add_argument("--skip-floor", action="store_true", help="leave out the GT-ICP floor row")
     ap.add_argument("--out", type=Path, default=None, help="write the tables here (e.g. benchmarks/results/fine.md)")
