@@ -59,7 +59,7 @@ class JointSettings:
     kernel: float = 1.0
     samples: int = 500
     samples_fine: int = 1000
-    iterations: int = 8
+    iterations: int = 6
     min_corr: int = 30
     tol: float = 0.02
     tol_coarse: float = 0.1
@@ -259,7 +259,7 @@ def _fmt_axis(v: np.ndarray) -> str:
 def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Sequence[float], group: np.ndarray,
                  placed: np.ndarray, roots: Sequence[int], names: Sequence[str] | None = None,
                  graph_pairs: set[tuple[int, int]] | None = None,
-                 settings: JointSettings | None = None, cache: dict | None = None) -> FineResult:
+                 settings: JointSettings | None = None, cache: dict | None = None, threads: int = 1) -> FineResult:
     """Refine the synchronised scan->world ``poses (N, 4, 4)`` of the ``placed`` scans jointly.
 
     Args:
@@ -271,6 +271,8 @@ def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Seq
         graph_pairs: the pose graph's pairs ``(i, j), i < j`` (marks :attr:`FinePair.in_graph`).
         cache: a dict that receives the finest level's KD-trees and normals (for :func:`mdgd_pyg.metrics.crispness`
             on the same clouds).
+        threads: associate pairs on this many threads (the KD-tree queries release the GIL; the result does not
+            depend on it).
 
     Returns:
         :class:`~mdgd_pyg.fine.FineResult` (``poses`` are the input ones where the stage was undone).
@@ -278,6 +280,20 @@ def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Seq
     cfg = settings or JointSettings()
     cache = {} if cache is None else cache
     n = len(pyramids)
+    pool = None
+    if threads > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        pool = ThreadPoolExecutor(threads)
+
+    def associate_all(lv, todo, Q, d):
+        jobs = [(x, y) for a, b in todo for x, y in ((a, b), (b, a))]
+
+        def run(xy):
+            return lv.associate(xy[0], xy[1], Q, d)
+
+        return list(pool.map(run, jobs)) if pool is not None else [run(xy) for xy in jobs]
+
     names = list(names) if names is not None else [f"scan_{k}" for k in range(n)]
     placed = np.asarray(placed, dtype=bool)
     group = np.asarray(group)
@@ -302,12 +318,8 @@ def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Seq
         tol = cfg.tol if finest else cfg.tol_coarse
         pairs = None
         for it in range(cfg.iterations):
-            corrs = []
-            for a, b in lv.pairs(P, group, placed, d) if pairs is None else pairs:
-                for x, y in ((a, b), (b, a)):
-                    cr = lv.associate(x, y, P, d)
-                    if len(cr.q) >= cfg.min_corr:
-                        corrs.append(cr)
+            todo = lv.pairs(P, group, placed, d) if pairs is None else pairs
+            corrs = [cr for cr in associate_all(lv, todo, P, d) if len(cr.q) >= cfg.min_corr]
             if not corrs:
                 break
             if it == 0:  # the level's pairs: those that overlap at its first association
@@ -350,9 +362,11 @@ def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Seq
     d, c = cfg.distance * scales[-1], cfg.kernel * scales[-1]
 
     def final_corrs(Q):
+        todo = lv.pairs(Q, group, placed, d)
+        got = associate_all(lv, todo, Q, d)
         out = {}
-        for a, b in lv.pairs(Q, group, placed, d):
-            both = [lv.associate(x, y, Q, d) for x, y in ((a, b), (b, a))]
+        for k, (a, b) in enumerate(todo):
+            both = got[2 * k: 2 * k + 2]
             if sum(len(cr.q) for cr in both) >= 2 * cfg.min_corr:
                 out[(a, b)] = both
         return out
@@ -373,7 +387,7 @@ def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Seq
     for (a, b), cr in sorted(after.items()):
         m = min(len(lv.sample[a]), len(lv.sample[b]))
         nc = sum(len(x.q) for x in cr)
-        bef = before.get((a, b)) or [lv.associate(x, y, P0, d) for x, y in ((a, b), (b, a))]
+        bef = before.get((a, b)) or associate_all(lv, [(a, b)], P0, d)
         pairs.append(FinePair(a, b, float(min(1.0, nc / (2 * max(m, 1)))), int(nc), _median_abs(bef, P0),
                               _median_abs(cr, P),
                               bool(graph_pairs and (a, b) in graph_pairs)))
@@ -400,5 +414,7 @@ def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Seq
             status[-1] += f"; degenerate: {desc} held"
             notes.append(f"{names[k]}: degenerate geometry (a plane or a line?): {desc} is not constrained by the "
                          "overlaps and was held at the global pose")
+    if pool is not None:
+        pool.shutdown()
     return FineResult(mode="joint", poses=out_poses, moved_deg=moved_deg, moved=moved, status=status, pairs=pairs,
                       scales=tuple(float(s) for s in scales), iterations=accepted, rejected=rejected, notes=notes)

@@ -53,7 +53,8 @@ def fine_registration(points: Sequence[np.ndarray], poses: np.ndarray, voxel_siz
                         "fine")
     roots = gauge_roots(poses, group, placed)
     cache: dict = {}  # the finest level's trees and normals, for the crispness too
-    res = joint_refine(pyramids, poses, scales, group, placed, roots, names, graph_pairs, cfg, cache)
+    res = joint_refine(pyramids, poses, scales, group, placed, roots, names, graph_pairs, cfg, cache,
+                       threads=threads if executor is None else 1)
     pts = [p.points[-1].astype(np.float64) for p in pyramids]
     main = placed & (group == 0)
     kw = dict(max_distance=voxel_size, use=main, max_queries=cfg.report_points, seed=cfg.seed, cache=cache)
