@@ -87,10 +87,10 @@ def test_overview_is_a_png_without_matplotlib(file_result, tmp_path):
 def test_an_interrupted_write_leaves_the_previous_results_whole(file_result, tmp_path, monkeypatch):
     """The files are moved into place only when all are written: a failure while writing the last one leaves the
     earlier run's files as they were and no half-written folder behind."""
+    from dataclasses import replace
+
     import mdgd_pyg.report_html as page
     from mdgd_pyg.errors import MdgdError
-
-    from dataclasses import replace
 
     result = file_result
     first = write_report(result, tmp_path, figure=False, html=False)
