@@ -43,14 +43,11 @@ def pair_errors(pred: np.ndarray, gt: np.ndarray, pairs: np.ndarray) -> tuple[np
 
 
 def data_spacing(points: np.ndarray, sample: int = 20000, seed: int = 0) -> float:
-    """Median distance from a point to its nearest neighbour (on up to ``sample`` query points)."""
-    from scipy.spatial import cKDTree
+    """Median distance from a point to its nearest neighbour (on up to ``sample`` query points): the library's
+    :func:`mdgd_pyg.frontend.descriptors.point_spacing` (imported here, so this module imports no torch)."""
+    from mdgd_pyg.frontend.descriptors import point_spacing
 
-    points = np.asarray(points, dtype=np.float64)
-    rng = np.random.default_rng(seed)
-    q = points[rng.choice(len(points), min(sample, len(points)), replace=False)]
-    d, _ = cKDTree(points).query(q, k=2)
-    return float(np.median(d[:, 1]))
+    return point_spacing(points, sample, seed)
 
 
 def gt_overlap(scans: Sequence[np.ndarray], gt_poses: np.ndarray, voxel: float) -> np.ndarray:

@@ -21,12 +21,13 @@ def posegraph_fine(points: list[np.ndarray], poses: np.ndarray, voxel_size: floa
     """Refined scan->world poses ``(N, 4, 4)`` and the seconds it took."""
     import open3d as o3d
 
-    from mdgd_pyg.fine.clouds import fine_scales, point_spacing, pyramid_job
+    from mdgd_pyg.fine.clouds import SPACING_SAMPLE, fine_scales, pyramid_job
     from mdgd_pyg.fine.stage import MAX_POINTS
+    from mdgd_pyg.frontend.descriptors import point_spacing
 
     reg = o3d.pipelines.registration
     t0 = time.perf_counter()
-    spacing = float(np.median([point_spacing(p) for p in points[:3]]))
+    spacing = float(np.median([point_spacing(p, SPACING_SAMPLE) for p in points[:3]]))
     scales = fine_scales(voxel_size, spacing)
     pyr = [pyramid_job(p, scales, MAX_POINTS) for p in points]
     P = np.asarray(poses, dtype=np.float64).copy()

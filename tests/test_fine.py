@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mdgd_pyg.fine.clouds import fine_scales, point_spacing
+from mdgd_pyg.fine.clouds import fine_scales
 from mdgd_pyg.fine.joint import JointSettings
 from mdgd_pyg.fine.stage import fine_registration, gauge_roots
+from mdgd_pyg.frontend.descriptors import point_spacing
 from mdgd_pyg.geometry import so3_exp
 from mdgd_pyg.metrics import crispness, relative_errors
 

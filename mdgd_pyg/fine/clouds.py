@@ -1,5 +1,5 @@
 """The fine stage's input: each scan's resolution pyramid (voxel-down-sampled points), from the scan's own
-own points, and the resolutions to use (docs/method.md §15.1).
+points, and the resolutions to use (docs/method.md §15.1).
 
 :func:`fine_scales` picks ``v, v/2, v/4, ...`` from the global stage's voxel ``v`` down to the data's own point
 spacing; :func:`pyramid_job` builds one scan's clouds at those resolutions. The job is a module-level function of
@@ -12,20 +12,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["point_spacing", "fine_scales", "ScanPyramid", "pyramid_job"]
+__all__ = ["SPACING_SAMPLE", "fine_scales", "ScanPyramid", "pyramid_job"]
 
-SPACING_SAMPLE = 5000  # points whose nearest-neighbour distance estimates a scan's spacing
-
-
-def point_spacing(points: np.ndarray, seed: int = 0) -> float:
-    """The median nearest-neighbour distance of ``points (K, 3)`` (estimated on ``SPACING_SAMPLE`` of them)."""
-    from scipy.spatial import cKDTree
-
-    pts = np.asarray(points, dtype=np.float64)
-    rng = np.random.default_rng(seed)
-    sample = pts[rng.choice(len(pts), min(len(pts), SPACING_SAMPLE), replace=False)]
-    d, _ = cKDTree(pts, leafsize=64, balanced_tree=False, compact_nodes=False).query(sample, k=2)
-    return float(np.median(d[:, 1]))
+#: points whose nearest-neighbour distance estimates a scan's spacing
+#: (:func:`mdgd_pyg.frontend.descriptors.point_spacing`)
+SPACING_SAMPLE = 5000
 
 
 def fine_scales(voxel_size: float, spacing: float, levels: int = 4) -> tuple[float, ...]:

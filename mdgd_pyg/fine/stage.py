@@ -9,9 +9,10 @@ from typing import Any
 
 import numpy as np
 
-from mdgd_pyg.fine.clouds import fine_scales, point_spacing, pyramid_job
+from mdgd_pyg.fine.clouds import SPACING_SAMPLE, fine_scales, pyramid_job
 from mdgd_pyg.fine.joint import JointSettings, joint_refine
 from mdgd_pyg.fine.result import FineResult
+from mdgd_pyg.frontend.descriptors import point_spacing
 
 __all__ = ["MAX_POINTS", "gauge_roots", "fine_registration"]
 
@@ -47,7 +48,7 @@ def fine_registration(points: Sequence[np.ndarray], poses: np.ndarray, voxel_siz
     placed = np.asarray(placed, dtype=bool)
     probe = np.flatnonzero(placed)
     probe = probe[np.linspace(0, len(probe) - 1, min(3, len(probe))).round().astype(int)]
-    spacing = float(np.median([point_spacing(points[i], cfg.seed) for i in probe]))
+    spacing = float(np.median([point_spacing(points[i], SPACING_SAMPLE, cfg.seed) for i in probe]))
     scales = fine_scales(voxel_size, spacing, levels)
     pyramids = map_jobs(pyramid_job, [(p, scales, MAX_POINTS, threads) for p in points], executor, progress,
                         "fine")

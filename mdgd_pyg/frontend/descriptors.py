@@ -28,7 +28,7 @@ import numpy as np
 
 from mdgd_pyg.errors import FormatError, ScanReadError
 
-__all__ = ["ScanFeatures", "default_voxel_size", "compute_features", "load_features_npz"]
+__all__ = ["ScanFeatures", "point_spacing", "default_voxel_size", "compute_features", "load_features_npz"]
 
 
 @dataclass
@@ -103,6 +103,19 @@ def _down_sample_with_normals(pts: np.ndarray, nrm: np.ndarray, v: float):
     return out
 
 
+def point_spacing(points: np.ndarray, sample: int = 20000, seed: int = 0) -> float:
+    """The median nearest-neighbour distance of ``points (K, 3)``: of ``sample`` seeded points to their nearest
+    neighbour in the whole cloud (exact; the KD-tree is built unbalanced with leaves of 64 points, about twice as
+    fast to build)."""
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    q = pts[rng.choice(len(pts), min(len(pts), sample), replace=False)]
+    d, _ = cKDTree(pts, leafsize=64, balanced_tree=False, compact_nodes=False).query(q, k=2)
+    return float(np.median(d[:, 1]))
+
+
 def default_voxel_size(points: np.ndarray, seed: int = 0) -> float:
     """Voxel size for a scan ``(N, 3)``: ``max(sqrt(diag/100 * 5 d_nn), 2 d_nn)`` (see the module docstring).
 
@@ -112,18 +125,12 @@ def default_voxel_size(points: np.ndarray, seed: int = 0) -> float:
     the voxel by up to 1 % (generated rooms), and on the look-alike room of ``tests/test_pipeline.py`` a 0.46 %
     smaller voxel flipped 5 of 10 scans: the sample stays at ``SPACING_SAMPLE`` = 20 000.
     """
-    from scipy.spatial import cKDTree
-
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 10 or not np.isfinite(pts).all():
         pts = _as_points(pts)  # raises on bad shapes / too few points, drops non-finite rows
     lo, hi = np.percentile(pts, [1, 99], axis=0)
     diag = float(np.linalg.norm(hi - lo))
-    rng = np.random.default_rng(seed)
-    sample = pts[rng.choice(len(pts), min(len(pts), SPACING_SAMPLE), replace=False)]
-    tree = cKDTree(pts, leafsize=64, balanced_tree=False, compact_nodes=False)
-    d, _ = tree.query(sample, k=2)  # the sample's neighbours in the whole scan: exact spacing
-    d_nn = float(np.median(d[:, 1]))
+    d_nn = point_spacing(pts, SPACING_SAMPLE, seed)
     if diag <= 0 or d_nn <= 0:
         raise ScanReadError("points: all points coincide; no voxel size can be derived, pass voxel_size")
     return float(max(np.sqrt(diag / 100.0 * 5.0 * d_nn), 2.0 * d_nn))
