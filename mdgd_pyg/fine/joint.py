@@ -35,10 +35,9 @@ import numpy as np
 
 from mdgd_pyg.fine.clouds import ScanPyramid
 from mdgd_pyg.fine.result import FinePair, FineResult
+from mdgd_pyg.geometry import geodesic_angle, so3_exp
 
 __all__ = ["JointSettings", "joint_refine"]
-
-_DEBUG = False
 
 
 @dataclass(frozen=True)
@@ -70,16 +69,8 @@ class JointSettings:
 
 def _exp_se3(xi: np.ndarray) -> np.ndarray:
     """``(K, 6)`` ``(omega, v)`` to ``(K, 4, 4)``: ``[[Exp(omega), v], [0, 1]]`` (a first-order left update)."""
-    w = xi[:, :3]
-    th = np.linalg.norm(w, axis=1)[:, None, None]
-    K = np.zeros((len(xi), 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
-    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
-    small = th < 1e-8
-    a = np.where(small, 1.0, np.sin(th) / np.where(small, 1.0, th))
-    b = np.where(small, 0.5, (1 - np.cos(th)) / np.where(small, 1.0, th * th))
     out = np.tile(np.eye(4), (len(xi), 1, 1))
-    out[:, :3, :3] = np.eye(3) + a * K + b * (K @ K)
+    out[:, :3, :3] = so3_exp(np.ascontiguousarray(xi[:, :3], dtype=np.float64))
     out[:, :3, 3] = xi[:, 3:]
     return out
 
@@ -306,6 +297,7 @@ def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Seq
     shift[:3, 3] = -centre
     P0 = shift @ np.asarray(poses, dtype=np.float64)
     P = P0.copy()
+    radius = np.array([p.radius for p in pyramids])
     touched = np.zeros(n, dtype=bool)
     weak: dict[int, list] = {}
     accepted = rejected = 0
@@ -349,11 +341,7 @@ def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Seq
                 lam *= 10
             else:
                 break
-            radius = np.array([p.radius for p in pyramids])
             moved = np.maximum(np.linalg.norm(step[:, :3], axis=1) * radius, np.linalg.norm(step[:, 3:], axis=1))
-            if _DEBUG:
-                print(f"level {level} s={s:.4g} corr={sum(len(x.q) for x in corrs)} cost={cost:.4g} "
-                      f"step={moved.max() / s:.3g} s lam={lam:.2g}")
             if moved.max() < tol * s:
                 break
     # The finest level's objective at the global and at the refined poses, with fresh correspondences each.
@@ -391,13 +379,12 @@ def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Seq
         pairs.append(FinePair(a, b, float(min(1.0, nc / (2 * max(m, 1)))), int(nc), _median_abs(bef, P0),
                               _median_abs(cr, P),
                               bool(graph_pairs and (a, b) in graph_pairs)))
-    status, moved_deg, moved = [], np.zeros(n), np.zeros(n)
+    status, moved = [], np.zeros(n)
+    moved_deg = np.degrees(geodesic_angle(np.asarray(poses, dtype=np.float64)[:, :3, :3], out_poses[:, :3, :3]))
     overlapping = np.zeros(n, dtype=bool)
     for p in pairs:
         overlapping[p.i] = overlapping[p.j] = True
     for k in range(n):
-        R = out_poses[k, :3, :3] @ poses[k, :3, :3].T
-        moved_deg[k] = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
         m = pyramids[k].points[-1].mean(0)
         moved[k] = np.linalg.norm((out_poses[k, :3, :3] - poses[k, :3, :3]) @ m + out_poses[k, :3, 3] - poses[k, :3, 3])
         if not placed[k]:
