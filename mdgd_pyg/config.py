@@ -59,8 +59,9 @@ class PipelineConfig:
             (``benchmarks/results/scale.md``).
         threads: torch and Open3D threads inside each per-scan / per-pair job (1: on small tensors thread
             barriers cost more than they save, and Open3D's ICP is only reproducible with one thread).
-        feature_threads: Open3D threads of each feature job (normals and FPFH are per point, so the result does
-            not depend on it); 0: all of the machine's cores (right for jobs run one after another).
+        feature_threads: Open3D threads of each per-scan job, features and the fine stage's pyramids (normals,
+            FPFH and voxel grids are per point, so the result does not depend on it); 0: all of the machine's cores
+            for jobs run one after another, 1 on an executor (:meth:`scan_job_threads`).
         progress: show progress bars (stderr).
     """
 
@@ -110,6 +111,13 @@ class PipelineConfig:
         if unknown:
             raise TypeError(f"unknown pipeline setting(s): {', '.join(sorted(unknown))}")
         return replace(self, **changes)
+
+    def scan_job_threads(self, executor: Any = None) -> int:
+        """Threads of each per-scan job (features, the fine stage's pyramids): ``feature_threads``, or when it is 0
+        every core for jobs run one after another in this process and one each on an ``executor``'s workers."""
+        import os
+
+        return self.feature_threads or (1 if executor is not None else os.cpu_count() or 1)
 
     def candidates_per_scan(self, n: int) -> int | None:
         """``m`` for ``n`` scans, or ``None`` when every pair is matched."""

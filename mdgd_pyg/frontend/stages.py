@@ -9,7 +9,6 @@ any ``executor`` with a ``concurrent.futures``-style ``map(fn, *iterables)``.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field, fields
 from functools import partial
@@ -109,8 +108,7 @@ def compute_scene_features(points: Sequence[np.ndarray], config: PipelineConfig,
     voxel = float(config.voxel_size) if config.voxel_size is not None else scene_voxel_size(points)
     vps = list(viewpoints) if viewpoints is not None else [None] * n
     nrm = list(normals) if normals is not None else [None] * n
-    # 0: every core for jobs run one after another here, one each on an executor's workers
-    threads = config.feature_threads or (1 if executor is not None else os.cpu_count() or 1)
+    threads = config.scan_job_threads(executor)
     job = partial(_capture, features_job)
     items = [(points[i], voxel, config.max_keypoints, config.seed + i, vps[i], nrm[i], threads) for i in range(n)]
     keys = None

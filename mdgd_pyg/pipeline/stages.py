@@ -220,11 +220,9 @@ def fine_joint(points: Sequence[np.ndarray], poses: np.ndarray, voxel_size: floa
                executor: Any = None, ground_truth: np.ndarray | None = None):
     """The joint fine stage (:func:`mdgd_pyg.fine.stage.fine_registration`) on the scans' own ``points`` from the
     synchronised ``poses``: a :class:`~mdgd_pyg.fine.FineResult`."""
-    import os
-
     from mdgd_pyg.fine.joint import JointSettings
     from mdgd_pyg.fine.stage import fine_registration
 
-    threads = config.threads if executor is not None else (config.feature_threads or os.cpu_count() or 1)
-    return fine_registration(points, poses, voxel_size, component, placed, names, set(used), executor, threads,
+    return fine_registration(points, poses, voxel_size, component, placed, names, set(used), executor,
+                             config.scan_job_threads(executor),
                              JointSettings(seed=config.seed), progress=config.progress, ground_truth=ground_truth)
