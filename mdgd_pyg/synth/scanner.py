@@ -41,6 +41,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "DepthSensor",
+    "pinhole_intrinsics",
     "ROOM_SENSOR",
     "OBJECT_SENSOR",
     "ScanSet",
@@ -56,6 +57,13 @@ __all__ = [
     "scan_handheld",
     "scan_turntable",
 ]
+
+
+def pinhole_intrinsics(width: int, height: int, fov_deg: float) -> np.ndarray:
+    """The (3, 3) pinhole matrix of an image ``width x height`` with horizontal field of view ``fov_deg``,
+    principal point at the image centre."""
+    f = (width / 2) / math.tan(math.radians(fov_deg) / 2)
+    return np.array([[f, 0.0, width / 2], [0.0, f, height / 2], [0.0, 0.0, 1.0]])
 
 
 @dataclass(frozen=True)
@@ -84,8 +92,7 @@ class DepthSensor:
 
     def intrinsics(self) -> np.ndarray:
         """The (3, 3) pinhole matrix, principal point at the image centre."""
-        f = (self.width / 2) / math.tan(math.radians(self.fov_deg) / 2)
-        return np.array([[f, 0.0, self.width / 2], [0.0, f, self.height / 2], [0.0, 0.0, 1.0]])
+        return pinhole_intrinsics(self.width, self.height, self.fov_deg)
 
 
 #: A Kinect-like room scanner: 3 fused 200x150 frames make a fragment of up to 90k points.
@@ -354,8 +361,7 @@ class RGBDSensor:
 
     def intrinsics(self) -> np.ndarray:
         """The (3, 3) pinhole matrix, principal point at the image centre."""
-        f = (self.width / 2) / math.tan(math.radians(self.fov_deg) / 2)
-        return np.array([[f, 0.0, self.width / 2], [0.0, f, self.height / 2], [0.0, 0.0, 1.0]])
+        return pinhole_intrinsics(self.width, self.height, self.fov_deg)
 
     def sigma_axial(self, z, theta=0.0) -> np.ndarray:
         """Axial noise standard deviation (m) at depth ``z`` and incidence ``theta`` (radians)."""
