@@ -131,12 +131,14 @@ def _group_notes(names: Sequence[str], placed: np.ndarray, component: np.ndarray
     return notes
 
 
-def _ground_truth(gt, inputs) -> np.ndarray:
-    """The caller's ``(len(scans), 4, 4)`` ground truth, for the scans that were kept."""
+def _ground_truth(gt) -> np.ndarray | None:
+    """The caller's ``(len(scans), 4, 4)`` ground truth as float64, checked before any work."""
+    if gt is None:
+        return None
     gt = np.asarray(gt, dtype=np.float64)
     if gt.ndim != 3 or gt.shape[1:] != (4, 4):
         raise ValueError(f"ground_truth must be (N, 4, 4) scan->world poses, got shape {gt.shape}")
-    return gt[inputs.kept]
+    return gt
 
 
 def register_scans(
@@ -198,6 +200,7 @@ def register_scans(
             raise ValueError(f"viewpoints must be 'origin', None or one position per scan, got {viewpoints!r}")
         viewpoints = [np.zeros(3)] * len(scans)
     _check(scans, config, names=names, features=features, viewpoints=viewpoints, ground_truth=ground_truth)
+    ground_truth = _ground_truth(ground_truth)
     times, t_all = _StageTimes(), time.perf_counter()
     with times("read"):
         inputs = read_inputs(scans, names, config.on_bad_input)
@@ -243,7 +246,7 @@ def register_scans(
     fine, quality = None, {}
     if config.fine == "joint":
         with times("fine"):
-            gt = None if ground_truth is None else _ground_truth(ground_truth, inputs)
+            gt = None if ground_truth is None else ground_truth[inputs.kept]
             fine = stages.fine_joint(inputs.points, poses, voxel, component, placed, inputs.names, used, config,
                                      executor, gt)
             poses = fine.poses
