@@ -36,7 +36,8 @@ class ScanInputs:
     def check_enough(self) -> None:
         """Raise :class:`~mdgd_pyg.errors.ScanReadError` naming what was skipped when fewer than 2 scans are usable."""
         if len(self.points) < 2:
-            why = "; ".join(f"{s}: {r}" for s, r in self.skipped if r != "duplicate")
+            why = "; ".join(r if r.startswith(f"{s}:") else f"{s}: {r}"  # readers' errors name the file already
+                            for s, r in self.skipped if r != "duplicate")
             raise ScanReadError(f"need at least 2 usable scans to register, got {len(self.points)}"
                                 + (f" ({why})" if why else ""))
 
