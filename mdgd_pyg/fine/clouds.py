@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["SPACING_SAMPLE", "fine_scales", "ScanPyramid", "pyramid_job"]
+__all__ = ["SPACING_SAMPLE", "fine_scales", "ScanPyramid", "voxel_centroids", "pyramid_job"]
 
 #: points whose nearest-neighbour distance estimates a scan's spacing
 #: (:func:`mdgd_pyg.frontend.descriptors.point_spacing`)
@@ -42,11 +42,27 @@ class ScanPyramid:
     scales: tuple[float, ...] = ()
 
 
+def voxel_centroids(points: np.ndarray, voxel: float) -> np.ndarray:
+    """The centroid of the points in each occupied cell of a grid of ``voxel`` (origin at the points' minimum):
+    ``(M, 3)`` float64 from ``points (K, 3)``, in cell-key order. Open3D's ``voxel_down_sample`` gives the same
+    cells; this is about twice as fast on a 260 k-point fragment (one sort instead of a hash map)."""
+    q = np.floor((points - points.min(0)) / voxel).astype(np.int64)
+    span = q.max(0) + 1
+    keys = (q[:, 0] * span[1] + q[:, 1]) * span[2] + q[:, 2]
+    _, inv, count = np.unique(keys, return_inverse=True, return_counts=True)
+    out = np.empty((len(count), 3))
+    for c in range(3):
+        out[:, c] = np.bincount(inv, points[:, c], len(count))
+    return out / count[:, None]
+
+
 def pyramid_job(points: np.ndarray, scales: tuple[float, ...], max_points: int, threads: int = 1,
                 all_normals: int = 40000) -> ScanPyramid:
-    """Voxel-down-sample ``points (K, 3)`` at each of ``scales`` (Open3D): the finest level from the points, each
-    coarser one from the next finer level (cheaper; a centroid of centroids). A level keeps at most
-    ``max_points`` points (evenly, by a coarser voxel grid where the voxel gives more).
+    """Voxel-down-sample ``points (K, 3)`` at each of ``scales``: the finest level from the points
+    (:func:`voxel_centroids`), each coarser one from the next finer level (Open3D; a centroid of centroids, cheaper).
+    A level keeps at most ``max_points`` points: beyond it, an evenly spaced ``max_points`` of its points in
+    cell-key order (lines of cells: a spread-out subset; a second, coarser voxel pass gave the same accuracy and
+    cost 0.09 s more per room fragment).
 
     Normals (10 nearest neighbours, Open3D) of every point of the levels with at most ``all_normals`` points:
     there most points receive a correspondence, and Open3D's estimate took 0.13 s of CPU for 37 k bunny points
@@ -57,15 +73,19 @@ def pyramid_job(points: np.ndarray, scales: tuple[float, ...], max_points: int, 
 
     from mdgd_pyg.frontend.jobs import limit_threads
 
-    pts = np.array(points, dtype=np.float64)  # a copy: Ray hands jobs read-only arrays, Open3D wants writeable
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pts = np.asarray(points, dtype=np.float64)
     out, nrm = [], []
     with limit_threads(threads):
+        cloud = None
         for s in reversed(scales):  # fine to coarse
-            down = cloud.voxel_down_sample(s)
+            if cloud is None:
+                down = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(voxel_centroids(pts, s)))
+            else:
+                down = cloud.voxel_down_sample(s)
             k = len(down.points)
-            if k > max_points:  # area ~ count * s^2: one coarser grid reaches max_points
-                down = down.voxel_down_sample(s * np.sqrt(k / max_points) * 1.02)
+            if k > max_points:
+                keep = (np.arange(max_points) * (k / max_points)).astype(np.int64)
+                down = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(down.points)[keep]))
             out.append(np.asarray(down.points, dtype=np.float32))
             if len(down.points) <= all_normals:
                 down.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(10))

@@ -102,16 +102,23 @@ class _Corr:
 
 def _even_sample(points: np.ndarray, n: int, cell: float, offset: float, rng) -> np.ndarray:
     """About ``n`` of ``points (K, 3)``: one random point per occupied cell of a grid of ``cell`` (shifted by
-    ``offset`` cells), so the sample covers the scan evenly (less variance than ``n`` uniform draws)."""
+    ``offset`` cells), so the sample covers the scan evenly (less variance than ``n`` uniform draws).
+
+    The cells are filled from ``CANDIDATES * n`` random draws rather than all ``K`` points (a cell holding ``K / n``
+    points is then missed with probability about ``exp(-CANDIDATES)``): 5x cheaper on a 90 k-point level."""
     if len(points) <= n:
         return points
-    perm = rng.permutation(len(points))
+    m = len(points) if len(points) <= CANDIDATES * n else CANDIDATES * n
+    perm = rng.permutation(len(points)) if m == len(points) else rng.integers(0, len(points), m)
     q = np.floor(points[perm] / cell + offset).astype(np.int64)
     q -= q.min(0)
     span = q.max(0) + 1
     keys = (q[:, 0] * span[1] + q[:, 1]) * span[2] + q[:, 2]
     _, first = np.unique(keys, return_index=True)
-    return points[perm[np.sort(first)]]
+    return points[np.unique(perm[first])]
+
+
+CANDIDATES = 16  # random draws per wanted sample point in _even_sample
 
 
 class _Level:
