@@ -18,7 +18,8 @@ at twice the data's own point spacing, coarse-to-fine at 2 and 1 of that voxel, 
 voxels; what it moves the GT by is the best agreement with the GT a geometric method can reach), mdgd
 ``register_scans(paths, fine=...)`` with the library defaults otherwise (auto voxel, learned sync; ``joint`` is
 skipped with a note where it raises), and ``open3d_multiway`` of ``bench_real.py`` (voxel 5 cm rooms, 3 mm objects).
-Times: total seconds per method; the fine stage's seconds are ``result.times["fine"]`` (joint) or
+Times: total seconds per method; the fine stage's seconds are ``result.times["fine"]`` (joint; since 2026-12-18
+without the merged cloud's crispness, timed as ``times["quality"]`` and still in the total) or
 ``result.times["refine"]`` (pairwise) and its share of mdgd's total.
 
 Run:  OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_fine.py [--only kitchen bunny turntable handheld]
@@ -229,7 +230,8 @@ def main(argv: list[str] | None = None) -> int:
             "Scored pairs: GT overlap ≥ 0.3 (SGHR overlap at 2.5 cm for rooms, 1.5 mm for objects, radius 3 voxels). "
             "re / te: rotation (°) / translation (mm) error of T_ij = P_i^-1 P_j against the GT; unplaced scans count "
             "as inf. Floor: point-to-plane ICP from the GT at 2x the data's point spacing (levels 2v, v; distance "
-            "2 voxels). Fine s: `times['fine']` (joint) or `times['refine']` (pairwise). Targets (issue 11): re and te "
+            "2 voxels). Fine s: `times['fine']` (joint; the crispness is `times['quality']`, in the total) or "
+            "`times['refine']` (pairwise). Targets (issue 11): re and te "
             "median / floor ≤ 1.10, at least as good as Open3D, Open3D s / ours s ≥ 2, fine share ≤ 30 %.", "",
         ]
         if args.out is not None:

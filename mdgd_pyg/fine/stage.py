@@ -1,10 +1,12 @@
-"""The fine stage as the pipeline runs it: pyramids (one job per scan), :func:`~mdgd_pyg.fine.joint.joint_refine`,
-then the merged cloud's crispness at the global and at the fine poses (docs/method.md §15)."""
+"""The fine stage as the pipeline runs it: pyramids (one job per scan) and :func:`~mdgd_pyg.fine.joint.joint_refine`
+(:func:`refine_jointly`), then the merged cloud's crispness at the global and at the fine poses
+(:func:`measure_crispness`, timed by the pipeline as its own ``quality`` stage: a measurement, not registration;
+docs/method.md §15)."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -14,7 +16,7 @@ from mdgd_pyg.fine.joint import JointSettings, joint_refine
 from mdgd_pyg.fine.result import FineResult
 from mdgd_pyg.frontend.descriptors import point_spacing
 
-__all__ = ["MAX_POINTS", "gauge_roots", "fine_registration"]
+__all__ = ["MAX_POINTS", "gauge_roots", "FineClouds", "refine_jointly", "measure_crispness", "fine_registration"]
 
 MAX_POINTS = 100000  # points per scan and level (thinned evenly beyond it): a 3 x 3 m fragment at 1.4 cm
 
@@ -28,27 +30,34 @@ def gauge_roots(poses: np.ndarray, group: np.ndarray, placed: np.ndarray) -> lis
     return out
 
 
-def fine_registration(points: Sequence[np.ndarray], poses: np.ndarray, voxel_size: float, group: np.ndarray,
-                      placed: np.ndarray, names: Sequence[str] | None = None,
-                      graph_pairs: set[tuple[int, int]] | None = None, executor: Any = None, threads: int = 1,
-                      settings: JointSettings | None = None, levels: int = 4, progress: bool = False,
-                      ground_truth: np.ndarray | None = None) -> FineResult:
-    """Joint fine registration of the scans' own ``points`` (``N`` arrays ``(K_i, 3)``) from ``poses``.
+@dataclass
+class FineClouds:
+    """What the crispness needs from a refinement: each scan's finest cloud ``points[k] (K_k, 3)`` float64 in its
+    frame and ``cache`` (scan -> its KD-tree and normals, filled by the solver's finest level)."""
 
-    Resolutions: ``v, v/2, ...`` down to the data's point spacing (the median of three placed scans,
-    :func:`~mdgd_pyg.fine.clouds.fine_scales`). Adds to the result the finest clouds' crispness
-    (:func:`mdgd_pyg.metrics.crispness` within ``voxel_size``) at the input and at the refined poses, and the
-    per-point residuals of up to ``settings.report_points`` points per scan; with ``ground_truth`` poses
-    ``(N, 4, 4)``, also the crispness at those (``crispness_gt``).
-    """
+    points: list[np.ndarray]
+    cache: dict
+
+
+def refine_jointly(points: Sequence[np.ndarray], poses: np.ndarray, voxel_size: float, group: np.ndarray,
+                   placed: np.ndarray, names: Sequence[str] | None = None,
+                   graph_pairs: set[tuple[int, int]] | None = None, executor: Any = None, threads: int = 1,
+                   settings: JointSettings | None = None, levels: int = 4, progress: bool = False,
+                   spacing: float | None = None) -> tuple[FineResult, FineClouds]:
+    """Joint fine registration of the scans' own ``points`` (``N`` arrays ``(K_i, 3)``) from ``poses``: the
+    result and the finest clouds (for :func:`measure_crispness`).
+
+    Resolutions: ``v, v/2, ...`` down to the data's point spacing ``spacing`` (by default the median of three
+    placed scans', :func:`~mdgd_pyg.fine.clouds.fine_scales`; the pipeline passes the one its voxel size came
+    from)."""
     from mdgd_pyg.frontend.stages import map_jobs
-    from mdgd_pyg.metrics import crispness
 
     cfg = settings or JointSettings()
     placed = np.asarray(placed, dtype=bool)
-    probe = np.flatnonzero(placed)
-    probe = probe[np.linspace(0, len(probe) - 1, min(3, len(probe))).round().astype(int)]
-    spacing = float(np.median([point_spacing(points[i], SPACING_SAMPLE, cfg.seed) for i in probe]))
+    if spacing is None:
+        probe = np.flatnonzero(placed)
+        probe = probe[np.linspace(0, len(probe) - 1, min(3, len(probe))).round().astype(int)]
+        spacing = float(np.median([point_spacing(points[i], SPACING_SAMPLE, cfg.seed) for i in probe]))
     scales = fine_scales(voxel_size, spacing, levels)
     pyramids = map_jobs(pyramid_job, [(p, scales, MAX_POINTS, threads) for p in points], executor, progress,
                         "fine")
@@ -56,9 +65,22 @@ def fine_registration(points: Sequence[np.ndarray], poses: np.ndarray, voxel_siz
     cache: dict = {}  # the finest level's trees and normals, for the crispness too
     res = joint_refine(pyramids, poses, scales, group, placed, roots, names, graph_pairs, cfg, cache,
                        threads=threads if executor is None else 1)
-    pts = [p.points[-1].astype(np.float64) for p in pyramids]
-    main = placed & (group == 0)
-    kw = dict(max_distance=voxel_size, use=main, max_queries=cfg.report_points, seed=cfg.seed, cache=cache)
+    return res, FineClouds([p.points[-1].astype(np.float64) for p in pyramids], cache)
+
+
+def measure_crispness(res: FineResult, clouds: FineClouds, poses: np.ndarray, voxel_size: float,
+                      group: np.ndarray, placed: np.ndarray, settings: JointSettings | None = None,
+                      ground_truth: np.ndarray | None = None) -> FineResult:
+    """``res`` with the crispness (:func:`mdgd_pyg.metrics.crispness` within ``voxel_size``, on the finest clouds
+    of the main group) at the input ``poses`` and at the refined ones, and the per-point residuals of up to
+    ``settings.report_points`` points per scan; with ``ground_truth`` poses ``(N, 4, 4)``, also the crispness at
+    those (``crispness_gt``)."""
+    from mdgd_pyg.metrics import crispness
+
+    cfg = settings or JointSettings()
+    pts = clouds.points
+    main = np.asarray(placed, dtype=bool) & (np.asarray(group) == 0)
+    kw = dict(max_distance=voxel_size, use=main, max_queries=cfg.report_points, seed=cfg.seed, cache=clouds.cache)
     before = crispness(pts, None, poses, **kw)  # normals from the cache the finest level filled
     after = crispness(pts, None, res.poses, **kw)
     gt = {} if ground_truth is None else crispness(pts, None, ground_truth, **kw).as_dict()
@@ -66,3 +88,15 @@ def fine_registration(points: Sequence[np.ndarray], poses: np.ndarray, voxel_siz
     return replace(res, points=[p[k] for p, k in zip(pts, idx, strict=True)],
                    residual=[a[k] for a, k in zip(after.per_point, idx, strict=True)],
                    crispness_before=before.as_dict(), crispness_after=after.as_dict(), crispness_gt=gt)
+
+
+def fine_registration(points: Sequence[np.ndarray], poses: np.ndarray, voxel_size: float, group: np.ndarray,
+                      placed: np.ndarray, names: Sequence[str] | None = None,
+                      graph_pairs: set[tuple[int, int]] | None = None, executor: Any = None, threads: int = 1,
+                      settings: JointSettings | None = None, levels: int = 4, progress: bool = False,
+                      ground_truth: np.ndarray | None = None, spacing: float | None = None) -> FineResult:
+    """:func:`refine_jointly` then :func:`measure_crispness`: the refined poses with the merged cloud's crispness
+    before and after (and at ``ground_truth`` when given)."""
+    res, clouds = refine_jointly(points, poses, voxel_size, group, placed, names, graph_pairs, executor, threads,
+                                 settings, levels, progress, spacing)
+    return measure_crispness(res, clouds, poses, voxel_size, group, placed, settings, ground_truth)

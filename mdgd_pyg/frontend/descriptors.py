@@ -28,7 +28,8 @@ import numpy as np
 
 from mdgd_pyg.errors import FormatError, ScanReadError
 
-__all__ = ["ScanFeatures", "point_spacing", "default_voxel_size", "compute_features", "load_features_npz"]
+__all__ = ["ScanFeatures", "point_spacing", "default_voxel_size", "voxel_and_spacing", "compute_features",
+           "load_features_npz"]
 
 
 @dataclass
@@ -125,6 +126,12 @@ def default_voxel_size(points: np.ndarray, seed: int = 0) -> float:
     the voxel by up to 1 % (generated rooms), and on the look-alike room of ``tests/test_pipeline.py`` a 0.46 %
     smaller voxel flipped 5 of 10 scans: the sample stays at ``SPACING_SAMPLE`` = 20 000.
     """
+    return voxel_and_spacing(points, seed)[0]
+
+
+def voxel_and_spacing(points: np.ndarray, seed: int = 0) -> tuple[float, float]:
+    """:func:`default_voxel_size` of ``points (N, 3)`` and the point spacing ``d_nn`` it came from
+    (:func:`point_spacing` of ``SPACING_SAMPLE`` points)."""
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 10 or not np.isfinite(pts).all():
         pts = _as_points(pts)  # raises on bad shapes / too few points, drops non-finite rows
@@ -133,7 +140,7 @@ def default_voxel_size(points: np.ndarray, seed: int = 0) -> float:
     d_nn = point_spacing(pts, SPACING_SAMPLE, seed)
     if diag <= 0 or d_nn <= 0:
         raise ScanReadError("points: all points coincide; no voxel size can be derived, pass voxel_size")
-    return float(max(np.sqrt(diag / 100.0 * 5.0 * d_nn), 2.0 * d_nn))
+    return float(max(np.sqrt(diag / 100.0 * 5.0 * d_nn), 2.0 * d_nn)), d_nn
 
 
 SPACING_SAMPLE = 20000  # points whose nearest-neighbour spacing gives d_nn in default_voxel_size

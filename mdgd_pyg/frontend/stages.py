@@ -23,7 +23,7 @@ from mdgd_pyg.frontend.jobs import PairMatch, PairRegistration, features_job, ma
 from mdgd_pyg.frontend.matching import MATCH_STAT_NAMES, Matches
 
 __all__ = ["map_jobs", "cached_map_jobs", "SceneFeatures", "PairStatistics", "scene_voxel_size",
-           "compute_scene_features", "match_scene_pairs", "register_scene_pairs", "Pair"]
+           "scene_voxel_and_spacing", "compute_scene_features", "match_scene_pairs", "register_scene_pairs", "Pair"]
 
 Pair = tuple[int, int]  # an unordered pair of scan indices, i < j
 
@@ -72,17 +72,25 @@ def _capture(fn: Callable, *args) -> Any:
 def scene_voxel_size(points: Sequence[np.ndarray]) -> float:
     """Median of the per-scan :func:`~mdgd_pyg.frontend.descriptors.default_voxel_size` (degenerate scans skipped:
     they are reported when their features fail)."""
-    from mdgd_pyg.frontend.descriptors import default_voxel_size
+    return scene_voxel_and_spacing(points)[0]
 
-    sizes = []
+
+def scene_voxel_and_spacing(points: Sequence[np.ndarray]) -> tuple[float, float]:
+    """:func:`scene_voxel_size` and the median point spacing of the same scans (what the fine stage's finest
+    resolution stops at), from one nearest-neighbour query per scan."""
+    from mdgd_pyg.frontend.descriptors import voxel_and_spacing
+
+    sizes, spacings = [], []
     for p in points:
         try:
-            sizes.append(default_voxel_size(p))
+            v, d = voxel_and_spacing(p)
         except ScanReadError:
             continue
+        sizes.append(v)
+        spacings.append(d)
     if not sizes:
         raise ScanReadError("no scan has enough spread to derive a voxel size; pass voxel_size (--voxel-size)")
-    return float(np.median(sizes))
+    return float(np.median(sizes)), float(np.median(spacings))
 
 
 @dataclass
@@ -95,6 +103,7 @@ class SceneFeatures:
     voxel_size: float
     failed: list[tuple[int, ScanReadError]] = field(default_factory=list)
     keys: list[str] | None = None  # cache keys of ``features`` (content + settings), when a cache is used
+    spacing: float | None = None  # the scans' median point spacing, when the voxel size was derived from it
 
 
 def compute_scene_features(points: Sequence[np.ndarray], config: PipelineConfig,
@@ -105,7 +114,8 @@ def compute_scene_features(points: Sequence[np.ndarray], config: PipelineConfig,
     or the :func:`scene_voxel_size`. Scans whose features fail are listed in ``failed``, not raised. ``cache``: a
     :class:`~mdgd_pyg.frontend.cache.JobCache` (features keyed by the scan's content and the settings)."""
     n = len(points)
-    voxel = float(config.voxel_size) if config.voxel_size is not None else scene_voxel_size(points)
+    voxel, spacing = ((float(config.voxel_size), None) if config.voxel_size is not None
+                      else scene_voxel_and_spacing(points))
     vps = list(viewpoints) if viewpoints is not None else [None] * n
     nrm = list(normals) if normals is not None else [None] * n
     threads = config.scan_job_threads(executor)
@@ -122,7 +132,7 @@ def compute_scene_features(points: Sequence[np.ndarray], config: PipelineConfig,
     ok = [i for i, r in enumerate(out) if not isinstance(r, ScanReadError)]
     return SceneFeatures([out[i] for i in ok], ok, voxel,
                          [(i, r) for i, r in enumerate(out) if isinstance(r, ScanReadError)],
-                         None if keys is None else [keys[i] for i in ok])
+                         None if keys is None else [keys[i] for i in ok], spacing)
 
 
 @dataclass

@@ -73,7 +73,7 @@ def _check(scans: Sequence[Any], config: PipelineConfig, **per_scan: Sequence | 
 
 def _features(inputs, scans, config: PipelineConfig, features, viewpoints, executor, cache):
     """The features stage: ``(inputs of the scans that have features, their features, voxel size, cache keys,
-    notes)``."""
+    notes, point spacing or None)``."""
     from mdgd_pyg.frontend.descriptors import load_features_npz
     from mdgd_pyg.frontend.stages import compute_scene_features
 
@@ -81,7 +81,7 @@ def _features(inputs, scans, config: PipelineConfig, features, viewpoints, execu
         feats = [load_features_npz(features[k]) if isinstance(features[k], (str, Path)) else features[k]
                  for k in inputs.kept]
         voxel = config.voxel_size if config.voxel_size is not None else float(np.median([f.voxel_size for f in feats]))
-        return inputs, feats, float(voxel), None, []
+        return inputs, feats, float(voxel), None, [], None
     vps = [viewpoints[k] for k in inputs.kept] if viewpoints is not None else None
     scene = compute_scene_features(inputs.points, config, vps, inputs.normals, executor, cache)
     notes = []
@@ -95,7 +95,7 @@ def _features(inputs, scans, config: PipelineConfig, features, viewpoints, execu
         _warn(notes)
         raise ScanReadError(f"need at least 2 usable scans to register, got {len(scene.kept)} after computing "
                             "features")
-    return inputs.select(scene.kept), scene.features, scene.voxel_size, scene.keys, notes
+    return inputs.select(scene.kept), scene.features, scene.voxel_size, scene.keys, notes, scene.spacing
 
 
 def _records(pairs, stats, score, chosen, registered, transforms) -> list[PairRecord]:
@@ -207,7 +207,8 @@ def register_scans(
         _warn(inputs.notes)
         inputs.check_enough()
     with times("features"):
-        inputs, feats, voxel, keys, notes = _features(inputs, scans, config, features, viewpoints, executor, cache)
+        inputs, feats, voxel, keys, notes, spacing = _features(inputs, scans, config, features, viewpoints, executor,
+                                                               cache)
         _warn(notes)
     n = len(feats)
     with times("candidates"):
@@ -246,9 +247,11 @@ def register_scans(
     fine, quality = None, {}
     if config.fine == "joint":
         with times("fine"):
+            fine, clouds = stages.fine_joint(inputs.points, poses, voxel, component, placed, inputs.names, used,
+                                             config, executor, spacing)
+        with times("quality"):  # the merged cloud's crispness: a measurement of the result, not registration
             gt = None if ground_truth is None else ground_truth[inputs.kept]
-            fine = stages.fine_joint(inputs.points, poses, voxel, component, placed, inputs.names, used, config,
-                                     executor, gt)
+            fine = stages.fine_quality(fine, clouds, poses, voxel, component, placed, config, gt)
             poses = fine.poses
             quality = {"crispness": fine.crispness_after}
             if fine.crispness_gt:

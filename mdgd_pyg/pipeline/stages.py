@@ -24,7 +24,7 @@ from mdgd_pyg.graph.construction import k_eff
 
 __all__ = ["NEEDS_OVERLAP_ESTIMATE", "candidate_pairs", "overlap_scores", "choose_pairs", "pair_flag",
            "RegisteredPairs", "register_pairs", "components", "pose_graph", "synchronise", "refine_pairs",
-           "fine_joint"]
+           "fine_joint", "fine_quality"]
 
 # Synchronisers whose edge_conf overlap column must be an overlap estimate (the OverlapNet's), not a ranking.
 NEEDS_OVERLAP_ESTIMATE = ("mdgd",)
@@ -217,12 +217,24 @@ def refine_pairs(features: Sequence[ScanFeatures], used: Sequence[Pair], poses: 
 
 def fine_joint(points: Sequence[np.ndarray], poses: np.ndarray, voxel_size: float, component: np.ndarray,
                placed: np.ndarray, names: Sequence[str], used: Sequence[Pair], config: PipelineConfig,
-               executor: Any = None, ground_truth: np.ndarray | None = None):
-    """The joint fine stage (:func:`mdgd_pyg.fine.stage.fine_registration`) on the scans' own ``points`` from the
-    synchronised ``poses``: a :class:`~mdgd_pyg.fine.FineResult`."""
+               executor: Any = None, spacing: float | None = None):
+    """The joint fine stage (:func:`mdgd_pyg.fine.stage.refine_jointly`) on the scans' own ``points`` from the
+    synchronised ``poses``, down to the data's point ``spacing`` (estimated when ``None``): ``(FineResult,
+    FineClouds)``."""
     from mdgd_pyg.fine.joint import JointSettings
-    from mdgd_pyg.fine.stage import fine_registration
+    from mdgd_pyg.fine.stage import refine_jointly
 
-    return fine_registration(points, poses, voxel_size, component, placed, names, set(used), executor,
-                             config.scan_job_threads(executor),
-                             JointSettings(seed=config.seed), progress=config.progress, ground_truth=ground_truth)
+    return refine_jointly(points, poses, voxel_size, component, placed, names, set(used), executor,
+                          config.scan_job_threads(executor), JointSettings(seed=config.seed),
+                          progress=config.progress, spacing=spacing)
+
+
+def fine_quality(fine, clouds, poses: np.ndarray, voxel_size: float, component: np.ndarray, placed: np.ndarray,
+                 config: PipelineConfig, ground_truth: np.ndarray | None = None):
+    """The merged cloud's crispness before and after the fine stage, and at ``ground_truth`` when given
+    (:func:`mdgd_pyg.fine.stage.measure_crispness`): the :class:`~mdgd_pyg.fine.FineResult` with them."""
+    from mdgd_pyg.fine.joint import JointSettings
+    from mdgd_pyg.fine.stage import measure_crispness
+
+    return measure_crispness(fine, clouds, poses, voxel_size, component, placed, JointSettings(seed=config.seed),
+                             ground_truth)
