@@ -57,27 +57,30 @@ def voxel_centroids(points: np.ndarray, voxel: float) -> np.ndarray:
 
 
 def pyramid_job(points: np.ndarray, scales: tuple[float, ...], max_points: int, threads: int = 1,
-                all_normals: int = 40000) -> ScanPyramid:
+                all_normals: int | tuple[int, ...] = 40000) -> ScanPyramid:
     """Voxel-down-sample ``points (K, 3)`` at each of ``scales``: the finest level from the points
     (:func:`voxel_centroids`), each coarser one from the next finer level (Open3D; a centroid of centroids, cheaper).
     A level keeps at most ``max_points`` points: beyond it, an evenly spaced ``max_points`` of its points in
     cell-key order (lines of cells: a spread-out subset; a second, coarser voxel pass gave the same accuracy and
     cost 0.09 s more per room fragment).
 
-    Normals (10 nearest neighbours, Open3D) of every point of the levels with at most ``all_normals`` points:
-    there most points receive a correspondence, and Open3D's estimate took 0.13 s of CPU for 37 k bunny points
-    against 0.42 s for a NumPy PCA of the same neighbours. Larger levels (a room-size fragment at its own 6 mm
-    spacing: about 300 k points) get ``None``: their normals are estimated where correspondences land
-    (:class:`mdgd_pyg.metrics.LazyNormals`, a few thousand points)."""
+    Normals (10 nearest neighbours, Open3D) of every point of the levels with at most ``all_normals`` points (one
+    number, or one per level, coarse to fine): there a good share of the points receives a correspondence, and
+    Open3D's estimate took 0.13 s of CPU for 37 k bunny points against 0.42 s for a NumPy PCA of the same
+    neighbours. Larger levels get ``None``: their normals are estimated where correspondences land
+    (:class:`mdgd_pyg.metrics.LazyNormals`, a few thousand points). The stage passes 40 times the level's sample
+    size: a room fragment's 35 k points at ``v/2`` then get lazy normals (1.7 s -> 1.2 s of pyramids on the
+    kitchen), the bunny's levels all get Open3D's (lazy ones there cost more in the solver than they save)."""
     import open3d as o3d
 
     from mdgd_pyg.frontend.jobs import limit_threads
 
     pts = np.asarray(points, dtype=np.float64)
     out, nrm = [], []
+    limits = (all_normals,) * len(scales) if isinstance(all_normals, int) else tuple(all_normals)
     with limit_threads(threads):
         cloud = None
-        for s in reversed(scales):  # fine to coarse
+        for s, limit in zip(reversed(scales), reversed(limits), strict=True):  # fine to coarse
             if cloud is None:
                 down = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(voxel_centroids(pts, s)))
             else:
@@ -87,7 +90,7 @@ def pyramid_job(points: np.ndarray, scales: tuple[float, ...], max_points: int, 
                 keep = (np.arange(max_points) * (k / max_points)).astype(np.int64)
                 down = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(down.points)[keep]))
             out.append(np.asarray(down.points, dtype=np.float32))
-            if len(down.points) <= all_normals:
+            if len(down.points) <= limit:
                 down.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(10))
                 nrm.append(np.asarray(down.normals, dtype=np.float32))
             else:

@@ -47,7 +47,11 @@ class JointSettings:
     distance: correspondence distance. kernel: the Geman-McClure scale. samples, samples_fine: points per scan
     matched into each overlapping scan at the coarse levels and at the finest (the result's accuracy is set
     there: on a generated object 500 random points per scan left 0.047 deg median pair error, 1000 or 2000 even
-    ones 0.027 and 0.026). iterations: at most, per level. min_corr: correspondences for a pair to count.
+    ones 0.027 and 0.026). iterations, iterations_fine: at most, per coarse level and at the finest (on the
+    generated handheld room, 6 at the finest left the median pair error 1.06 / 1.12 times the GT-ICP floor in
+    rotation / translation, 12 brought it to 1.02 / 1.09 for 15 % more time; the coarse levels stop earlier on
+    their looser tolerance). inner_steps: Gauss-Newton steps per association (3 with 12 finest iterations:
+    1.01 / 1.05 on the handheld room, 0.3 s more on the kitchen). min_corr: correspondences for a pair to count.
     tol, tol_coarse: the finest / the coarser levels' convergence threshold on the largest step (rotation times
     scan radius, or translation): a coarse level only has to bring the next one into its basin.
     degenerate: a direction of a scan's normal equations whose eigenvalue is below this fraction of the largest
@@ -59,6 +63,8 @@ class JointSettings:
     samples: int = 500
     samples_fine: int = 1000
     iterations: int = 6
+    iterations_fine: int = 12
+    inner_steps: int = 1
     min_corr: int = 30
     tol: float = 0.02
     tol_coarse: float = 0.1
@@ -316,14 +322,13 @@ def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Seq
         lam = 1e-4
         tol = cfg.tol if finest else cfg.tol_coarse
         pairs = None
-        for it in range(cfg.iterations):
+        for it in range(cfg.iterations_fine if finest else cfg.iterations):
             todo = lv.pairs(P, group, placed, d) if pairs is None else pairs
             corrs = [cr for cr in associate_all(lv, todo, P, d) if len(cr.q) >= cfg.min_corr]
             if not corrs:
                 break
             if it == 0:  # the level's pairs: those that overlap at its first association
                 pairs = sorted({(min(cr.a, cr.b), max(cr.a, cr.b)) for cr in corrs})
-            H, g, cost = _normal_equations(corrs, P, n, c)
             seen = np.zeros(n, dtype=bool)
             for cr in corrs:
                 seen[cr.a] = seen[cr.b] = True
@@ -331,25 +336,33 @@ def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Seq
             if not free.any():
                 break
             touched |= free
-            for k in np.flatnonzero(free):
-                centre_k = P[k, :3, :3] @ pyramids[k].points[level].mean(0) + P[k, :3, 3]
-                prior, axes = _degenerate_prior(H[k, k], centre_k, pyramids[k].radius, cfg.degenerate)
-                if prior is not None:
-                    H[k, k] += prior
-                    weak[k] = axes
-            for _ in range(6):
-                step = _solve(H, g, free, lam)
-                P_new = _exp_se3(step.reshape(-1, 6)) @ P
-                if _cost(corrs, P_new, c) < cost:
-                    P, lam = P_new, max(lam / 3, 1e-7)
-                    accepted += 1
+            stalled = converged = False
+            for inner in range(cfg.inner_steps):  # Gauss-Newton steps on these correspondences
+                H, g, cost = _normal_equations(corrs, P, n, c)
+                for k in np.flatnonzero(free):
+                    centre_k = P[k, :3, :3] @ pyramids[k].points[level].mean(0) + P[k, :3, 3]
+                    prior, axes = _degenerate_prior(H[k, k], centre_k, pyramids[k].radius, cfg.degenerate)
+                    if prior is not None:
+                        H[k, k] += prior
+                        weak[k] = axes
+                for _ in range(6):
+                    step = _solve(H, g, free, lam)
+                    P_new = _exp_se3(step.reshape(-1, 6)) @ P
+                    if _cost(corrs, P_new, c) < cost:
+                        P, lam = P_new, max(lam / 3, 1e-7)
+                        accepted += 1
+                        break
+                    rejected += 1
+                    lam *= 10
+                else:
+                    stalled = inner == 0  # no step lowers the cost at fresh correspondences: the level is done
                     break
-                rejected += 1
-                lam *= 10
-            else:
-                break
-            moved = np.maximum(np.linalg.norm(step[:, :3], axis=1) * radius, np.linalg.norm(step[:, 3:], axis=1))
-            if moved.max() < tol * s:
+                moved = np.maximum(np.linalg.norm(step[:, :3], axis=1) * radius,
+                                   np.linalg.norm(step[:, 3:], axis=1))
+                if moved.max() < tol * s:
+                    converged = inner == 0  # converged at fresh correspondences (else: associate again)
+                    break
+            if stalled or converged:
                 break
     # The finest level's objective at the global and at the refined poses, with fresh correspondences each.
     # An independent sample (another seed, the grid shifted by half a cell) judges the result.

@@ -19,6 +19,7 @@ from mdgd_pyg.frontend.descriptors import point_spacing
 __all__ = ["MAX_POINTS", "gauge_roots", "FineClouds", "refine_jointly", "measure_crispness", "fine_registration"]
 
 MAX_POINTS = 100000  # points per scan and level (thinned evenly beyond it): a 3 x 3 m fragment at 1.4 cm
+NORMALS_PER_SAMPLE = 40  # a level of at most this many points per sample point gets all its normals up front
 
 
 def gauge_roots(poses: np.ndarray, group: np.ndarray, placed: np.ndarray) -> list[int]:
@@ -59,8 +60,10 @@ def refine_jointly(points: Sequence[np.ndarray], poses: np.ndarray, voxel_size: 
         probe = probe[np.linspace(0, len(probe) - 1, min(3, len(probe))).round().astype(int)]
         spacing = float(np.median([point_spacing(points[i], SPACING_SAMPLE, cfg.seed) for i in probe]))
     scales = fine_scales(voxel_size, spacing, levels)
-    pyramids = map_jobs(pyramid_job, [(p, scales, MAX_POINTS, threads) for p in points], executor, progress,
-                        "fine")
+    normals = tuple(NORMALS_PER_SAMPLE * (cfg.samples_fine if k == len(scales) - 1 else cfg.samples)
+                    for k in range(len(scales)))
+    pyramids = map_jobs(pyramid_job, [(p, scales, MAX_POINTS, threads, normals) for p in points], executor,
+                        progress, "fine")
     roots = gauge_roots(poses, group, placed)
     cache: dict = {}  # the finest level's trees and normals, for the crispness too
     res = joint_refine(pyramids, poses, scales, group, placed, roots, names, graph_pairs, cfg, cache,
