@@ -57,11 +57,13 @@ class PipelineConfig:
             would prune few pairs), ``m = 3 k`` above. Not the default yet: on a generated floor of 4 rooms (100
             scans) ``m = 30`` left 0.74 of the same-room pairs within 2° / 0.1 m, all pairs 1.00
             (``benchmarks/results/scale.md``).
-        threads: torch and Open3D threads inside each per-scan / per-pair job (1: on small tensors thread
-            barriers cost more than they save, and Open3D's ICP is only reproducible with one thread).
-        feature_threads: Open3D threads of each per-scan job, features and the fine stage's pyramids (normals,
-            FPFH and voxel grids are per point, so the result does not depend on it); 0: all of the machine's cores
-            for jobs run one after another, 1 on an executor (:meth:`scan_job_threads`).
+        threads: torch and Open3D threads inside each pairwise-registration / ICP job (1: Open3D's ICP is only
+            reproducible with one thread).
+        feature_threads: threads of each job whose result does not depend on them: features and the fine stage's
+            pyramids (normals, FPFH and voxel grids are per point) and matching (a matrix product over 33
+            descriptor dimensions and row / column maxima: bit-identical matches with 1 and 2 threads on the
+            kitchen, 1.6-1.8x faster with 2); 0: all of the machine's cores for jobs run one after another, 1 on an
+            executor (:meth:`job_threads`).
         progress: show progress bars (stderr).
     """
 
@@ -112,9 +114,10 @@ class PipelineConfig:
             raise TypeError(f"unknown pipeline setting(s): {', '.join(sorted(unknown))}")
         return replace(self, **changes)
 
-    def scan_job_threads(self, executor: Any = None) -> int:
-        """Threads of each per-scan job (features, the fine stage's pyramids): ``feature_threads``, or when it is 0
-        every core for jobs run one after another in this process and one each on an ``executor``'s workers."""
+    def job_threads(self, executor: Any = None) -> int:
+        """Threads of each job whose result does not depend on them (features, matching, the fine stage's
+        pyramids): ``feature_threads``, or when it is 0 every core for jobs run one after another in this process
+        and one each on an ``executor``'s workers."""
         import os
 
         return self.feature_threads or (1 if executor is not None else os.cpu_count() or 1)

@@ -104,16 +104,16 @@ def _down_sample_with_normals(pts: np.ndarray, nrm: np.ndarray, v: float):
     return out
 
 
-def point_spacing(points: np.ndarray, sample: int = 20000, seed: int = 0) -> float:
+def point_spacing(points: np.ndarray, sample: int = 20000, seed: int = 0, workers: int = 1) -> float:
     """The median nearest-neighbour distance of ``points (K, 3)``: of ``sample`` seeded points to their nearest
     neighbour in the whole cloud (exact; the KD-tree is built unbalanced with leaves of 64 points, about twice as
-    fast to build)."""
+    fast to build; the query runs on ``workers`` threads, the same value)."""
     from scipy.spatial import cKDTree
 
     pts = np.asarray(points, dtype=np.float64)
     rng = np.random.default_rng(seed)
     q = pts[rng.choice(len(pts), min(len(pts), sample), replace=False)]
-    d, _ = cKDTree(pts, leafsize=64, balanced_tree=False, compact_nodes=False).query(q, k=2)
+    d, _ = cKDTree(pts, leafsize=64, balanced_tree=False, compact_nodes=False).query(q, k=2, workers=workers)
     return float(np.median(d[:, 1]))
 
 
@@ -129,15 +129,15 @@ def default_voxel_size(points: np.ndarray, seed: int = 0) -> float:
     return voxel_and_spacing(points, seed)[0]
 
 
-def voxel_and_spacing(points: np.ndarray, seed: int = 0) -> tuple[float, float]:
+def voxel_and_spacing(points: np.ndarray, seed: int = 0, workers: int = 1) -> tuple[float, float]:
     """:func:`default_voxel_size` of ``points (N, 3)`` and the point spacing ``d_nn`` it came from
-    (:func:`point_spacing` of ``SPACING_SAMPLE`` points)."""
+    (:func:`point_spacing` of ``SPACING_SAMPLE`` points, queried on ``workers`` threads)."""
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 10 or not np.isfinite(pts).all():
         pts = _as_points(pts)  # raises on bad shapes / too few points, drops non-finite rows
     lo, hi = np.percentile(pts, [1, 99], axis=0)
     diag = float(np.linalg.norm(hi - lo))
-    d_nn = point_spacing(pts, SPACING_SAMPLE, seed)
+    d_nn = point_spacing(pts, SPACING_SAMPLE, seed, workers)
     if diag <= 0 or d_nn <= 0:
         raise ScanReadError("points: all points coincide; no voxel size can be derived, pass voxel_size")
     return float(max(np.sqrt(diag / 100.0 * 5.0 * d_nn), 2.0 * d_nn)), d_nn

@@ -28,9 +28,12 @@ __all__ = ["limit_threads", "features_job", "match_job", "register_job", "icp_jo
 def limit_threads(n: int) -> Iterator[None]:
     """Run a block with ``n`` torch intra-op threads and ``n`` Open3D threads, then restore both.
 
-    One thread is the pipeline's default: the jobs' tensors are small (thread barriers cost more than they save on
-    2 shared cores: matching ran 10-20x slower with 2 threads), and Open3D's ICP sums in a thread-dependent order
-    (poses reproducible only to ~1e-5 with more than one thread).
+    Registration and ICP jobs get one thread (``PipelineConfig.threads``): Open3D's ICP sums in a thread-dependent
+    order (poses reproducible only to ~1e-5 with more than one thread). Features, matching and pyramids get
+    :meth:`~mdgd_pyg.config.PipelineConfig.job_threads` (every core when jobs run one after another): their results
+    do not depend on it. On cores shared with other busy processes, OpenMP's waiting threads can make several
+    threads much slower than one (matching once ran 10-20x slower with 2 threads at a load of 5-10): set
+    ``feature_threads=1`` there.
     """
     import open3d as o3d
     import torch

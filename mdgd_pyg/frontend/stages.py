@@ -75,15 +75,15 @@ def scene_voxel_size(points: Sequence[np.ndarray]) -> float:
     return scene_voxel_and_spacing(points)[0]
 
 
-def scene_voxel_and_spacing(points: Sequence[np.ndarray]) -> tuple[float, float]:
+def scene_voxel_and_spacing(points: Sequence[np.ndarray], workers: int = 1) -> tuple[float, float]:
     """:func:`scene_voxel_size` and the median point spacing of the same scans (what the fine stage's finest
-    resolution stops at), from one nearest-neighbour query per scan."""
+    resolution stops at), from one nearest-neighbour query per scan (on ``workers`` threads)."""
     from mdgd_pyg.frontend.descriptors import voxel_and_spacing
 
     sizes, spacings = [], []
     for p in points:
         try:
-            v, d = voxel_and_spacing(p)
+            v, d = voxel_and_spacing(p, workers=workers)
         except ScanReadError:
             continue
         sizes.append(v)
@@ -115,10 +115,10 @@ def compute_scene_features(points: Sequence[np.ndarray], config: PipelineConfig,
     :class:`~mdgd_pyg.frontend.cache.JobCache` (features keyed by the scan's content and the settings)."""
     n = len(points)
     voxel, spacing = ((float(config.voxel_size), None) if config.voxel_size is not None
-                      else scene_voxel_and_spacing(points))
+                      else scene_voxel_and_spacing(points, config.job_threads()))
     vps = list(viewpoints) if viewpoints is not None else [None] * n
     nrm = list(normals) if normals is not None else [None] * n
-    threads = config.scan_job_threads(executor)
+    threads = config.job_threads(executor)
     job = partial(_capture, features_job)
     items = [(points[i], voxel, config.max_keypoints, config.seed + i, vps[i], nrm[i], threads) for i in range(n)]
     keys = None
@@ -189,7 +189,8 @@ def match_scene_pairs(features: Sequence[ScanFeatures], pairs: Sequence[Pair], v
     from mdgd_pyg.frontend.matching import ecdf_thresholds, match_statistics
 
     n = len(features)
-    items = [(features[i], features[j], voxel_size, config.threads) for i, j in pairs]
+    threads = config.job_threads(executor)  # the matches do not depend on it
+    items = [(features[i], features[j], voxel_size, threads) for i, j in pairs]
     found: list[PairMatch] = cached_map_jobs(match_job, items, _pair_keys("match", keys, pairs, voxel_size), "match",
                                              cache, executor, config.progress, "matching")
     matches = {p: r.matches for p, r in zip(pairs, found, strict=True)}

@@ -225,7 +225,7 @@ def fine_joint(points: Sequence[np.ndarray], poses: np.ndarray, voxel_size: floa
     from mdgd_pyg.fine.stage import refine_jointly
 
     return refine_jointly(points, poses, voxel_size, component, placed, names, set(used), executor,
-                          config.scan_job_threads(executor), JointSettings(seed=config.seed),
+                          config.job_threads(executor), JointSettings(seed=config.seed),
                           progress=config.progress, spacing=spacing)
 
 
