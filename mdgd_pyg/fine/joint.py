@@ -140,7 +140,7 @@ class _Level:
         cache = {} if cache is None else cache  # scan -> (tree, normals), shared with metrics.crispness
         for i in np.flatnonzero(active):
             if i not in cache:
-                tree, nrm = cKDTree(self.pts[i]), pyramids[i].normals[level]
+                tree, nrm = cKDTree(self.pts[i], balanced_tree=False, compact_nodes=False), pyramids[i].normals[level]
                 cache[i] = (tree, LazyNormals(tree, self.pts[i]) if nrm is None else nrm.astype(np.float64))
         self.trees = {i: cache[i][0] for i in np.flatnonzero(active)}
         self.nrm = {i: cache[i][1] for i in np.flatnonzero(active)}
