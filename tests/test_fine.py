@@ -74,6 +74,23 @@ def test_joint_refinement_recovers_perturbed_poses(object_scene):
     assert [len(p) for p in res.points] == [len(r) for r in res.residual]
 
 
+def test_inner_gauss_newton_steps_reach_the_same_accuracy(object_scene):
+    """Several Gauss-Newton steps per association (``inner_steps``) reach the same accuracy as one, with more
+    accepted steps in all (the extra steps are taken)."""
+    from mdgd_pyg.fine.joint import JointSettings
+
+    s, gt = object_scene
+    v = s.voxel_size
+    start = _perturb(gt, 1.0, 2 * v, seed=1)
+    one = _run(s.scans, start, v)
+    three = _run(s.scans, start, v, settings=JointSettings(inner_steps=3))
+    re1, te1 = relative_errors(one.poses, gt)
+    re3, te3 = relative_errors(three.poses, gt)
+    assert np.median(te3) < 0.1 * v and np.median(te3) <= 1.2 * np.median(te1)
+    assert np.median(re3) <= 1.2 * np.median(re1)
+    assert three.iterations > one.iterations  # the extra inner steps were taken
+
+
 def test_ground_truth_stays_where_it_is(object_scene):
     """Started at the ground truth (noise-free poses), the stage moves no scan by more than its noise allows, and
     the merged cloud is no less crisp (the stage is undone when an independent sample says it is worse)."""

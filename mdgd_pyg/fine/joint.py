@@ -49,7 +49,7 @@ class JointSettings:
     there: on a generated object 500 random points per scan left 0.047 deg median pair error, 1000 or 2000 even
     ones 0.027 and 0.026). iterations, iterations_fine: at most, per coarse level and at the finest (on the
     generated handheld room, 6 at the finest left the median pair error 1.06 / 1.12 times the GT-ICP floor in
-    rotation / translation, 12 brought it to 1.02 / 1.09 for 15 % more time; the coarse levels stop earlier on
+    rotation / translation, 12 brought it to 1.04 / 1.09 for 15 % more time; the coarse levels stop earlier on
     their looser tolerance). inner_steps: Gauss-Newton steps per association (3 with 12 finest iterations:
     1.01 / 1.05 on the handheld room, 0.3 s more on the kitchen). min_corr: correspondences for a pair to count.
     tol, tol_coarse: the finest / the coarser levels' convergence threshold on the largest step (rotation times
