@@ -91,6 +91,18 @@ def test_inner_gauss_newton_steps_reach_the_same_accuracy(object_scene):
     assert three.iterations > one.iterations  # the extra inner steps were taken
 
 
+def test_min_fraction_leaves_out_weak_pairs(object_scene):
+    """A pair counts only with correspondences for ``min_fraction`` of the matched scan's sample: at 1.0 none
+    does, and no scan moves."""
+    from mdgd_pyg.fine.joint import JointSettings
+
+    s, gt = object_scene
+    start = _perturb(gt, 1.0, 2 * s.voxel_size, seed=1)
+    res = _run(s.scans, start, s.voxel_size, settings=JointSettings(min_fraction=1.0))
+    np.testing.assert_allclose(res.poses, start, atol=1e-12)
+    assert res.iterations == 0 and all(st != "refined" for st in res.status)
+
+
 def test_ground_truth_stays_where_it_is(object_scene):
     """Started at the ground truth (noise-free poses), the stage moves no scan by more than its noise allows, and
     the merged cloud is no less crisp (the stage is undone when an independent sample says it is worse)."""

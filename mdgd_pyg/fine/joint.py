@@ -52,6 +52,10 @@ class JointSettings:
     rotation / translation, 12 brought it to 1.04 / 1.09 for 15 % more time; the coarse levels stop earlier on
     their looser tolerance). inner_steps: Gauss-Newton steps per association (3 with 12 finest iterations:
     1.01 / 1.05 on the handheld room, 0.3 s more on the kitchen). min_corr: correspondences for a pair to count.
+    min_fraction: also at least this fraction of the sample of the scan matched (0: off). On the turntable, where
+    every two views' boxes meet, 0.1 cut the stage from 61 s to 41 s and lowered its errors (0.42 / 0.39 -> 0.39 /
+    0.37 of the floor); on the handheld room it raised the translation ratio from 1.09 to 1.12 (weak pairs there
+    hold the drift), so it is off by default.
     tol, tol_coarse: the finest / the coarser levels' convergence threshold on the largest step (rotation times
     scan radius, or translation): a coarse level only has to bring the next one into its basin.
     degenerate: a direction of a scan's normal equations whose eigenvalue is below this fraction of the largest
@@ -66,6 +70,7 @@ class JointSettings:
     iterations_fine: int = 12
     inner_steps: int = 1
     min_corr: int = 30
+    min_fraction: float = 0.0
     tol: float = 0.02
     tol_coarse: float = 0.1
     degenerate: float = 1e-2
@@ -324,7 +329,8 @@ def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Seq
         pairs = None
         for it in range(cfg.iterations_fine if finest else cfg.iterations):
             todo = lv.pairs(P, group, placed, d) if pairs is None else pairs
-            corrs = [cr for cr in associate_all(lv, todo, P, d) if len(cr.q) >= cfg.min_corr]
+            corrs = [cr for cr in associate_all(lv, todo, P, d)
+                     if len(cr.q) >= max(cfg.min_corr, cfg.min_fraction * len(lv.sample[cr.b]))]
             if not corrs:
                 break
             if it == 0:  # the level's pairs: those that overlap at its first association
