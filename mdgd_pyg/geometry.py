@@ -46,6 +46,7 @@ __all__ = [
     "se3_apply",
     "relative_pose",
     "random_rotation",
+    "voxel_keys",
 ]
 
 F = TypeVar("F", bound=Callable)
@@ -333,3 +334,15 @@ def random_rotation(n: int, generator: torch.Generator | None = None, dtype=torc
     """``n`` rotations uniform on SO(3) (Haar), from normalised Gaussian quaternions: ``(n, 3, 3)``."""
     q = torch.randn(n, 4, generator=generator, dtype=dtype)
     return quaternion_to_matrix(q)
+
+
+def voxel_keys(q: np.ndarray) -> np.ndarray:
+    """One int64 per row of integer voxel coordinates ``q (M, 3)`` (NumPy), ordered like the rows
+    lexicographically (so ``np.unique`` on the keys picks the same points, in the same order, as
+    ``np.unique(q, axis=0)``, which sorts rows and is about ten times slower). Grids too large to pack into 62 bits
+    fall back to the rows' rank."""
+    q = q - q.min(0)
+    span = q.max(0) + 1
+    if float(span[0]) * float(span[1]) * float(span[2]) >= 2.0**62:  # cannot pack: rows as they are
+        return np.unique(q, axis=0, return_inverse=True)[1].ravel()
+    return (q[:, 0] * span[1] + q[:, 1]) * span[2] + q[:, 2]

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from mdgd_pyg.errors import MdgdError
-from mdgd_pyg.geometry import relative_pose, se3_apply
+from mdgd_pyg.geometry import relative_pose, se3_apply, voxel_keys
 
 __all__ = ["write_report", "scan_colors", "merged_cloud", "OUTPUT_FILES"]
 
@@ -59,17 +59,6 @@ def scan_colors(n: int) -> np.ndarray:
     return np.array([colorsys.hsv_to_rgb(h, 1.0, 1.0) for h in np.arange(n) / n])
 
 
-def _voxel_keys(q: np.ndarray) -> np.ndarray:
-    """One int64 per row of integer voxel coordinates ``q (M, 3)``, ordered like the rows lexicographically (so
-    ``np.unique`` on the keys picks the same points, in the same order, as ``np.unique(q, axis=0)``, which sorts
-    rows and is about ten times slower)."""
-    q = q - q.min(0)
-    span = q.max(0) + 1
-    if float(span[0]) * float(span[1]) * float(span[2]) >= 2.0**62:  # cannot pack: rows as they are
-        return np.unique(q, axis=0, return_inverse=True)[1].ravel()
-    return (q[:, 0] * span[1] + q[:, 1]) * span[2] + q[:, 2]
-
-
 def merged_cloud(result, voxel_size: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Placed scans in world coordinates: ``points (M, 3)``, ``colors (M, 3)``, ``scan index (M,)``.
 
@@ -84,7 +73,7 @@ def merged_cloud(result, voxel_size: float | None = None) -> tuple[np.ndarray, n
         if not placed or comp != 0:
             continue
         w = se3_apply(np.asarray(result.poses[i], dtype=np.float64), np.asarray(p, dtype=np.float64))
-        _, keep = np.unique(_voxel_keys(np.floor(w / v).astype(np.int64)), return_index=True)
+        _, keep = np.unique(voxel_keys(np.floor(w / v).astype(np.int64)), return_index=True)
         pts.append(w[keep])
         col.append(np.repeat(cols[i][None], len(keep), 0))
         idx.append(np.full(len(keep), i))

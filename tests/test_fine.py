@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mdgd_pyg.fine.clouds import fine_scales
+from mdgd_pyg.fine.clouds import fine_scales, voxel_centroids
 from mdgd_pyg.fine.joint import JointSettings
 from mdgd_pyg.fine.stage import fine_registration, gauge_roots
 from mdgd_pyg.frontend.descriptors import point_spacing
@@ -52,6 +52,14 @@ def test_fine_scales_halve_down_to_the_data_spacing():
     assert fine_scales(0.01, 0.02) == (0.01,)
     pts = np.stack(np.meshgrid(np.arange(50), np.arange(50), [0]), -1).reshape(-1, 3) * 0.01
     assert point_spacing(pts) == pytest.approx(0.01)
+
+
+def test_voxel_centroids_are_the_mean_of_each_occupied_cell():
+    pts = np.random.default_rng(0).uniform(0, 1, (3000, 3))
+    got = voxel_centroids(pts, 0.25)
+    cells = np.floor((pts - pts.min(0)) / 0.25).astype(np.int64)
+    want = np.array([pts[(cells == c).all(1)].mean(0) for c in np.unique(cells, axis=0)])
+    np.testing.assert_allclose(got, want, atol=1e-12)
 
 
 def test_joint_refinement_recovers_perturbed_poses(object_scene):

@@ -14,11 +14,12 @@ import numpy as np
 import pytest
 from test_pipeline import box_scans, fast
 
+from mdgd_pyg.geometry import voxel_keys
 from mdgd_pyg.io.g2o import read_g2o
 from mdgd_pyg.io.poses import read_poses_json
 from mdgd_pyg.io.scans import scan_display_names, write_ply
 from mdgd_pyg.pipeline import register_scans
-from mdgd_pyg.report import _voxel_keys, merged_cloud, write_report
+from mdgd_pyg.report import merged_cloud, write_report
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +64,7 @@ def test_g2o_names_each_vertex_in_a_comment(file_result, tmp_path):
 def test_voxel_keys_pick_the_same_points_as_unique_rows():
     q = np.random.default_rng(0).integers(-50, 50, (5000, 3))
     _, want = np.unique(q, axis=0, return_index=True)
-    _, got = np.unique(_voxel_keys(q), return_index=True)
+    _, got = np.unique(voxel_keys(q), return_index=True)
     np.testing.assert_array_equal(got, want)
 
 

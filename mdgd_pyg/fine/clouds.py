@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mdgd_pyg.geometry import voxel_keys
+
 __all__ = ["SPACING_SAMPLE", "fine_scales", "ScanPyramid", "voxel_centroids", "pyramid_job"]
 
 #: points whose nearest-neighbour distance estimates a scan's spacing
@@ -46,9 +48,7 @@ def voxel_centroids(points: np.ndarray, voxel: float) -> np.ndarray:
     """The centroid of the points in each occupied cell of a grid of ``voxel`` (origin at the points' minimum):
     ``(M, 3)`` float64 from ``points (K, 3)``, in cell-key order. Open3D's ``voxel_down_sample`` gives the same
     cells; this is about twice as fast on a 260 k-point fragment (one sort instead of a hash map)."""
-    q = np.floor((points - points.min(0)) / voxel).astype(np.int64)
-    span = q.max(0) + 1
-    keys = (q[:, 0] * span[1] + q[:, 1]) * span[2] + q[:, 2]
+    keys = voxel_keys(np.floor((points - points.min(0)) / voxel).astype(np.int64))
     _, inv, count = np.unique(keys, return_inverse=True, return_counts=True)
     out = np.empty((len(count), 3))
     for c in range(3):

@@ -35,7 +35,7 @@ import numpy as np
 
 from mdgd_pyg.fine.clouds import ScanPyramid
 from mdgd_pyg.fine.result import FinePair, FineResult
-from mdgd_pyg.geometry import geodesic_angle, so3_exp
+from mdgd_pyg.geometry import geodesic_angle, so3_exp, voxel_keys
 
 __all__ = ["JointSettings", "joint_refine"]
 
@@ -121,11 +121,7 @@ def _even_sample(points: np.ndarray, n: int, cell: float, offset: float, rng) ->
         return points
     m = len(points) if len(points) <= CANDIDATES * n else CANDIDATES * n
     perm = rng.permutation(len(points)) if m == len(points) else rng.integers(0, len(points), m)
-    q = np.floor(points[perm] / cell + offset).astype(np.int64)
-    q -= q.min(0)
-    span = q.max(0) + 1
-    keys = (q[:, 0] * span[1] + q[:, 1]) * span[2] + q[:, 2]
-    _, first = np.unique(keys, return_index=True)
+    _, first = np.unique(voxel_keys(np.floor(points[perm] / cell + offset).astype(np.int64)), return_index=True)
     return points[np.unique(perm[first])]
 
 
