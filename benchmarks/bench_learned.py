@@ -56,6 +56,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
 SECTIONS = ("synth", "semireal", "real", "overlap", "ablation", "time", "inputs")
 CLASSICAL = ("hr-irls", "rotavg", "eig-se3", "l1-irls", "hara", "gtsam")
+PEERS = ("lits", "lits-rot")  # the learned peer with its authors' weights (docs/method.md §11.9)
 ABLATIONS = {"mdgd w/o IPR": {"drop_conf": ("ipr",)}, "mdgd w/o ICR": {"drop_conf": ("icr",)},
              "mdgd w/o refinement": {"refine": False},
              "mdgd w/o rotation refinement": {"rot_refine_iters": 0},
@@ -633,12 +634,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     need_synth = any(s in sections for s in ("synth", "overlap", "ablation", "inputs"))
     caches = load_held_out(held_out_specs(rooms, objects, models), args.cache_dir, models) if need_synth else []
     extra = [*ABLATIONS, *CONTROLS] if "ablation" in sections else []
-    synth_methods = ["mdgd", *VARIANTS, *CLASSICAL, *extra]
+    synth_methods = ["mdgd", *VARIANTS, *CLASSICAL, *PEERS, *extra]
     synth = run_synth(models, caches, synth_methods, out_dir) if ("synth" in sections or "ablation" in sections) \
         else None
     semi = None
     if ("semireal" in sections or "ablation" in sections) and have_data:
-        semi_methods = ["mdgd", *VARIANTS, *CLASSICAL, *extra]
+        semi_methods = ["mdgd", *VARIANTS, *CLASSICAL, *PEERS, *extra]
         t0 = time.perf_counter()
         semi, scene_names = run_semireal(models, semi_methods, 2 if args.quick else None)
         log(f"semireal: {time.perf_counter() - t0:.0f} s")
@@ -654,7 +655,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if runs is not None and any(s in sections for s in ("real", "time")):
         real = run_real(runs, open3d="real" in sections and not (args.quick or args.skip_open3d))
 
-    main_methods = ["mdgd", *VARIANTS, *CLASSICAL]
+    main_methods = ["mdgd", *VARIANTS, *CLASSICAL, *PEERS]
     if "synth" in sections and synth:
         parts.append(f"## Synthetic held-out scenes\n\n{len(caches)} scenes ({', '.join(c.name for c in caches)}), "
                      "the library's FPFH front end on every pair (recipe settings). RR: pairs with GT overlap >= 0.3 "

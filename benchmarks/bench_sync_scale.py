@@ -6,10 +6,12 @@ Sparse top-k rule with the GT distance as the overlap proxy), each unordered pai
 noise 2 deg (random axis), translation noise 3 cm; 20 % of the measurements are outliers (uniform random rotation,
 translation off by up to 1 m per axis). ``edge_conf`` (for ``mdgd``) is ``[0.5, 0.5, 0.5]`` for every edge.
 
-Each (method, N) runs in its own subprocess (``--timeout`` s, default 600): wall time of ``synchronize`` and the
-subprocess's peak resident memory (``ru_maxrss``, which includes the ~0.4 GB of the imported libraries and the
-graph; the baseline row ``none`` is that floor). Accuracy: rotation / translation errors after the least-squares
-gauge (:func:`mdgd_pyg.metrics.absolute_errors`), median over nodes, and the share of nodes within 5 deg and 0.2 m.
+Each (method, N) runs in its own subprocess (``--timeout`` s, default 600; a method that times out is not run at
+the larger N): wall and CPU time of ``synchronize`` (CPU time, of all the process's threads, stays right on a loaded
+machine) and the subprocess's peak resident memory (``ru_maxrss``, which includes the ~0.4 GB of the imported
+libraries and the graph; the baseline row ``none`` is that floor). Accuracy: rotation / translation errors after
+the least-squares gauge (:func:`mdgd_pyg.metrics.absolute_errors`), median over nodes, and the share of nodes
+within 5 deg and 0.2 m.
 
 Dense paths: ``spectral`` / ``hr-irls`` / ``eig-se3`` use a dense eigensolver up to ``DENSE_MAX`` = 300 nodes and
 scipy's sparse shift-invert Lanczos (``eigsh`` / ``eigs``) above, so every N here runs the sparse path.
@@ -78,9 +80,9 @@ def child(method: str, n: int) -> dict:
     g, P = make_graph(n)
     out = {"edges": int(g.edge_index.shape[1])}
     if method != "none":
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         Pe = synchronize(g, method).numpy()
-        out["s"] = time.perf_counter() - t0
+        out["s"], out["cpu_s"] = time.perf_counter() - t0, time.process_time() - c0
         r, tr = absolute_errors(Pe, P, align="lsq")
         out.update(rot_med=float(np.nanmedian(r)), trans_med=float(np.nanmedian(tr)),
                    ok=float(np.mean((r < 5) & (tr < 0.2))))
@@ -99,10 +101,15 @@ def main(argv=None) -> int:
     if args.child:
         print(json.dumps(child(args.child[0], int(args.child[1]))))
         return 0
-    lines = ["| method | N | edges | s | peak RSS MB | rot err median (deg) | trans err median (m) | "
-             "nodes within 5 deg / 0.2 m |", "|---|---|---|---|---|---|---|---|"]
-    for n in args.sizes:
+    lines = ["| method | N | edges | s | CPU s | peak RSS MB | rot err median (deg) | trans err median (m) | "
+             "nodes within 5 deg / 0.2 m |", "|---|---|---|---|---|---|---|---|---|"]
+    timed_out: dict[str, int] = {}
+    for n in sorted(args.sizes):
         for m in args.methods:
+            if m in timed_out:  # a larger graph cannot finish where a smaller one did not
+                lines.append(f"| {m} | {n} | | not run: > {args.timeout} s at N = {timed_out[m]} | | | | | |")
+                print(lines[-1], flush=True)
+                continue
             try:
                 p = subprocess.run([sys.executable, __file__, "--child", m, str(n)], capture_output=True, text=True,
                                    timeout=args.timeout, env=os.environ.copy())
@@ -110,12 +117,14 @@ def main(argv=None) -> int:
                 err = None if r else (p.stderr.strip().splitlines() or ["?"])[-1][:80]
             except subprocess.TimeoutExpired:
                 r, err = None, f"> {args.timeout} s"
+                timed_out[m] = n
             if r is None:
-                lines.append(f"| {m} | {n} | | not finished: {err} | | | | |")
+                lines.append(f"| {m} | {n} | | not finished: {err} | | | | | |")
             elif m == "none":
-                lines.append(f"| none (graph only) | {n} | {r['edges']} | | {r['peak_mb']:.0f} | | | |")
+                lines.append(f"| none (graph only) | {n} | {r['edges']} | | | {r['peak_mb']:.0f} | | | |")
             else:
-                lines.append(f"| {m} | {n} | {r['edges']} | {r['s']:.1f} | {r['peak_mb']:.0f} | {r['rot_med']:.2f} | "
+                lines.append(f"| {m} | {n} | {r['edges']} | {r['s']:.1f} | {r['cpu_s']:.1f} | {r['peak_mb']:.0f} | "
+                             f"{r['rot_med']:.2f} | "
                              f"{r['trans_med']:.3f} | {r['ok']:.3f} |")
             print(lines[-1], flush=True)
     table = "\n".join(lines)

@@ -144,7 +144,7 @@ def test_open3d_cloud_normals_are_used():
         c.normals = o3d.utility.Vector3dVector(-np.asarray(c.normals))  # facing away: the pipeline re-orients
         clouds.append(c)
     inputs = read_inputs(clouds, None, "skip")
-    assert all(n is not None and n.shape == p.shape for n, p in zip(inputs.normals, inputs.points, strict=True))
+    assert all(n is not None and n.shape == p.shape for n, p in zip(inputs.normals, inputs.sources, strict=True))
     res = register_scans(clouds, **FAST)
     ref = register_scans(scans, **FAST)
     assert res.placed.all()
@@ -158,7 +158,51 @@ def test_open3d_cloud_normals_are_used():
     assert np.allclose(f_own.normals[0], [0, 0, 1]) and f_own.normals[1] is None
     from mdgd_pyg.frontend.jobs import features_job
 
-    given = features_job(f_own.points[0], 0.05, 500, 0, np.zeros(3), f_own.normals[0])
-    estimated = features_job(f_own.points[0], 0.05, 500, 0, np.zeros(3), None)
+    given = features_job(f_own.sources[0], 0.05, 500, 0, np.zeros(3), f_own.normals[0])
+    estimated = features_job(f_own.sources[0], 0.05, 500, 0, np.zeros(3), None)
     assert np.allclose(np.abs(given.normals[:, 2]), 1.0) and not np.allclose(np.abs(estimated.normals[:, 2]), 1.0)
     assert np.abs(given.descriptors - estimated.descriptors).max() > 0.1
+
+
+def test_files_are_read_where_the_work_runs(tmp_path, one_thread):
+    """A file input is kept as its path and digest (the main process holds no raw cloud), with its own voxel size
+    and spacing measured; registering the files gives the poses of registering the same points as arrays."""
+    from mdgd_pyg.frontend.descriptors import voxel_and_spacing
+    from mdgd_pyg.io.sources import ScanFile, content_digest
+    from mdgd_pyg.pipeline.inputs import read_inputs
+
+    scans, _ = box_scans()
+    paths = []
+    for k, s in enumerate(scans):
+        paths.append(tmp_path / f"s{k}.npy")
+        np.save(paths[-1], s)
+    inputs = read_inputs(paths, None, "skip")
+    assert all(isinstance(s, ScanFile) for s in inputs.sources)
+    assert [s.n_points for s in inputs.sources] == [len(s) for s in scans]
+    assert inputs.digests == [content_digest(s) for s in scans]
+    assert np.allclose([inputs.voxels[0], inputs.spacings[0]], voxel_and_spacing(scans[0]), rtol=0, atol=0)
+    from_files = register_scans(paths, voxel_size=None, max_keypoints=1000, progress=False)
+    from_arrays = register_scans(scans, voxel_size=None, max_keypoints=1000, progress=False)
+    assert from_files.voxel_size == from_arrays.voxel_size
+    assert np.abs(from_files.poses - from_arrays.poses).max() < 1e-9
+
+
+def test_a_file_changed_during_the_run_is_named_and_the_others_go_on(tmp_path):
+    """A file rewritten between the read stage and a job that reads it again fails that scan by name (its features
+    are not computed from points the read stage never checked); the other scans' features are computed."""
+    from mdgd_pyg.errors import ScanReadError
+    from mdgd_pyg.frontend.stages import compute_scene_features
+    from mdgd_pyg.pipeline.inputs import read_inputs
+
+    scans, _ = box_scans()
+    paths = []
+    for k, s in enumerate(scans[:3]):
+        paths.append(tmp_path / f"s{k}.npy")
+        np.save(paths[-1], s)
+    inputs = read_inputs(paths, None, "skip")
+    np.save(paths[1], scans[1] + 0.01)  # same size, other values
+    with pytest.raises(ScanReadError, match="s1.npy: the file changed"):
+        inputs.sources[1].load()
+    scene = compute_scene_features(inputs.sources, PipelineConfig(**FAST), digests=inputs.digests)
+    assert scene.kept == [0, 2]
+    assert len(scene.failed) == 1 and scene.failed[0][0] == 1 and "s1.npy" in str(scene.failed[0][1])

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mdgd_pyg.geometry import voxel_keys
+from mdgd_pyg.io.sources import ScanSource, load_points
 
 __all__ = ["SPACING_SAMPLE", "fine_scales", "ScanPyramid", "voxel_centroids", "pyramid_job"]
 
@@ -56,9 +57,10 @@ def voxel_centroids(points: np.ndarray, voxel: float) -> np.ndarray:
     return out / count[:, None]
 
 
-def pyramid_job(points: np.ndarray, scales: tuple[float, ...], max_points: int, threads: int = 1,
+def pyramid_job(points: ScanSource, scales: tuple[float, ...], max_points: int, threads: int = 1,
                 all_normals: int | tuple[int, ...] = 40000) -> ScanPyramid:
-    """Voxel-down-sample ``points (K, 3)`` at each of ``scales``: the finest level from the points
+    """Voxel-down-sample ``points (K, 3)`` (or the file of a :class:`~mdgd_pyg.io.sources.ScanFile`, read by the
+    job) at each of ``scales``: the finest level from the points
     (:func:`voxel_centroids`), each coarser one from the next finer level (Open3D; a centroid of centroids, cheaper).
     A level keeps at most ``max_points`` points: beyond it, an evenly spaced ``max_points`` of its points in
     cell-key order (lines of cells: a spread-out subset; a second, coarser voxel pass gave the same accuracy and
@@ -75,7 +77,7 @@ def pyramid_job(points: np.ndarray, scales: tuple[float, ...], max_points: int, 
 
     from mdgd_pyg.frontend.jobs import limit_threads
 
-    pts = np.asarray(points, dtype=np.float64)
+    pts = load_points(points)
     out, nrm = [], []
     limits = (all_normals,) * len(scales) if isinstance(all_normals, int) else tuple(all_normals)
     with limit_threads(threads):

@@ -15,6 +15,7 @@ from mdgd_pyg.fine.clouds import SPACING_SAMPLE, fine_scales, pyramid_job
 from mdgd_pyg.fine.joint import JointSettings, joint_refine
 from mdgd_pyg.fine.result import FineResult
 from mdgd_pyg.frontend.descriptors import point_spacing
+from mdgd_pyg.io.sources import ScanSource, load_points
 
 __all__ = ["MAX_POINTS", "gauge_roots", "FineClouds", "refine_jointly", "measure_crispness", "fine_registration"]
 
@@ -40,13 +41,14 @@ class FineClouds:
     cache: dict
 
 
-def refine_jointly(points: Sequence[np.ndarray], poses: np.ndarray, voxel_size: float, group: np.ndarray,
+def refine_jointly(points: Sequence[ScanSource], poses: np.ndarray, voxel_size: float, group: np.ndarray,
                    placed: np.ndarray, names: Sequence[str] | None = None,
                    graph_pairs: set[tuple[int, int]] | None = None, executor: Any = None, threads: int = 1,
                    settings: JointSettings | None = None, levels: int = 4, progress: bool = False,
                    spacing: float | None = None) -> tuple[FineResult, FineClouds]:
-    """Joint fine registration of the scans' own ``points`` (``N`` arrays ``(K_i, 3)``) from ``poses``: the
-    result and the finest clouds (for :func:`measure_crispness`).
+    """Joint fine registration of the scans' own ``points`` (``N`` arrays ``(K_i, 3)``, or
+    :class:`~mdgd_pyg.io.sources.ScanFile` sources that the pyramid jobs read) from ``poses``: the result and the
+    finest clouds (for :func:`measure_crispness`).
 
     Resolutions: ``v, v/2, ...`` down to the data's point spacing ``spacing`` (by default the median of three
     placed scans', :func:`~mdgd_pyg.fine.clouds.fine_scales`; the pipeline passes the one its voxel size came
@@ -58,7 +60,7 @@ def refine_jointly(points: Sequence[np.ndarray], poses: np.ndarray, voxel_size: 
     if spacing is None:
         probe = np.flatnonzero(placed)
         probe = probe[np.linspace(0, len(probe) - 1, min(3, len(probe))).round().astype(int)]
-        spacing = float(np.median([point_spacing(points[i], SPACING_SAMPLE, cfg.seed) for i in probe]))
+        spacing = float(np.median([point_spacing(load_points(points[i]), SPACING_SAMPLE, cfg.seed) for i in probe]))
     scales = fine_scales(voxel_size, spacing, levels)
     normals = tuple(NORMALS_PER_SAMPLE * (cfg.samples_fine if k == len(scales) - 1 else cfg.samples)
                     for k in range(len(scales)))
@@ -93,7 +95,7 @@ def measure_crispness(res: FineResult, clouds: FineClouds, poses: np.ndarray, vo
                    crispness_before=before.as_dict(), crispness_after=after.as_dict(), crispness_gt=gt)
 
 
-def fine_registration(points: Sequence[np.ndarray], poses: np.ndarray, voxel_size: float, group: np.ndarray,
+def fine_registration(points: Sequence[ScanSource], poses: np.ndarray, voxel_size: float, group: np.ndarray,
                       placed: np.ndarray, names: Sequence[str] | None = None,
                       graph_pairs: set[tuple[int, int]] | None = None, executor: Any = None, threads: int = 1,
                       settings: JointSettings | None = None, levels: int = 4, progress: bool = False,

@@ -19,7 +19,7 @@ import numpy as np
 
 __all__ = ["JobCache", "CACHE_VERSION", "digest"]
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: a scan is keyed by the SHA-1 of its points (mdgd_pyg.io.sources.content_digest)
 
 
 def digest(*parts: Any) -> str:

@@ -20,6 +20,7 @@ import numpy as np
 from mdgd_pyg.errors import MdgdError
 from mdgd_pyg.frontend.descriptors import ScanFeatures
 from mdgd_pyg.frontend.matching import Matches
+from mdgd_pyg.io.sources import ScanSource, load_points
 
 __all__ = ["limit_threads", "features_job", "match_job", "register_job", "icp_job", "PairMatch", "PairRegistration"]
 
@@ -48,18 +49,20 @@ def limit_threads(n: int) -> Iterator[None]:
         o3d.utility.set_max_threads(old_o3d)
 
 
-def features_job(points: np.ndarray, voxel_size: float, max_keypoints: int, seed: int,
+def features_job(points: ScanSource, voxel_size: float, max_keypoints: int, seed: int,
                  viewpoint: np.ndarray | None = None, normals: np.ndarray | None = None,
                  threads: int = 1) -> ScanFeatures:
     """Keypoints + FPFH of one scan (:func:`~mdgd_pyg.frontend.descriptors.compute_features`).
 
-    Args: points ``(K, 3)``; normals ``(K, 3)`` or ``None`` (estimated); viewpoint ``(3,)`` or ``None``.
-    Raises :class:`~mdgd_pyg.errors.ScanReadError` for a scan that gives no features (e.g. degenerate).
+    Args: points ``(K, 3)``, or a :class:`~mdgd_pyg.io.sources.ScanFile` the job reads; normals ``(K, 3)`` or
+    ``None`` (estimated); viewpoint ``(3,)`` or ``None``.
+    Raises :class:`~mdgd_pyg.errors.ScanReadError` for a scan that gives no features (e.g. degenerate), or whose
+    file cannot be read again.
     """
     from mdgd_pyg.frontend.descriptors import compute_features
 
     with limit_threads(threads):
-        return compute_features(points, voxel_size=voxel_size, max_keypoints=max_keypoints, seed=seed,
+        return compute_features(load_points(points), voxel_size=voxel_size, max_keypoints=max_keypoints, seed=seed,
                                 viewpoint=viewpoint, normals=normals)
 
 

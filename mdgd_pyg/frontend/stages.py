@@ -21,9 +21,10 @@ from mdgd_pyg.errors import ScanReadError
 from mdgd_pyg.frontend.descriptors import ScanFeatures
 from mdgd_pyg.frontend.jobs import PairMatch, PairRegistration, features_job, match_job, register_job
 from mdgd_pyg.frontend.matching import MATCH_STAT_NAMES, Matches
+from mdgd_pyg.io.sources import ScanSource, content_digest, load_points
 
-__all__ = ["map_jobs", "cached_map_jobs", "SceneFeatures", "PairStatistics", "scene_voxel_size",
-           "scene_voxel_and_spacing", "compute_scene_features", "match_scene_pairs", "register_scene_pairs", "Pair"]
+__all__ = ["map_jobs", "cached_map_jobs", "SceneFeatures", "PairStatistics", "scene_voxel_and_spacing",
+           "compute_scene_features", "match_scene_pairs", "register_scene_pairs", "Pair"]
 
 Pair = tuple[int, int]  # an unordered pair of scan indices, i < j
 
@@ -69,21 +70,17 @@ def _capture(fn: Callable, *args) -> Any:
         return err
 
 
-def scene_voxel_size(points: Sequence[np.ndarray]) -> float:
-    """Median of the per-scan :func:`~mdgd_pyg.frontend.descriptors.default_voxel_size` (degenerate scans skipped:
-    they are reported when their features fail)."""
-    return scene_voxel_and_spacing(points)[0]
-
-
-def scene_voxel_and_spacing(points: Sequence[np.ndarray], workers: int = 1) -> tuple[float, float]:
-    """:func:`scene_voxel_size` and the median point spacing of the same scans (what the fine stage's finest
-    resolution stops at), from one nearest-neighbour query per scan (on ``workers`` threads)."""
+def scene_voxel_and_spacing(points: Sequence[ScanSource], workers: int = 1) -> tuple[float, float]:
+    """The scene's voxel size and point spacing: medians of the per-scan
+    :func:`~mdgd_pyg.frontend.descriptors.voxel_and_spacing` (one nearest-neighbour query per scan, on ``workers``
+    threads; degenerate scans skipped: they are reported when their features fail). The pipeline's read stage
+    measures the same per scan (:func:`mdgd_pyg.pipeline.inputs.read_job`)."""
     from mdgd_pyg.frontend.descriptors import voxel_and_spacing
 
     sizes, spacings = [], []
     for p in points:
         try:
-            v, d = voxel_and_spacing(p, workers=workers)
+            v, d = voxel_and_spacing(load_points(p), workers=workers)
         except ScanReadError:
             continue
         sizes.append(v)
@@ -106,16 +103,24 @@ class SceneFeatures:
     spacing: float | None = None  # the scans' median point spacing, when the voxel size was derived from it
 
 
-def compute_scene_features(points: Sequence[np.ndarray], config: PipelineConfig,
+def compute_scene_features(points: Sequence[ScanSource], config: PipelineConfig,
                            viewpoints: Sequence[np.ndarray | None] | None = None,
                            normals: Sequence[np.ndarray | None] | None = None,
-                           executor: Any = None, cache: Any = None) -> SceneFeatures:
+                           executor: Any = None, cache: Any = None,
+                           voxel_spacing: tuple[float, float] | None = None,
+                           digests: Sequence[str] | None = None) -> SceneFeatures:
     """Keypoints + FPFH of every scan (scan ``i`` sampled with seed ``config.seed + i``), at ``config.voxel_size``
-    or the :func:`scene_voxel_size`. Scans whose features fail are listed in ``failed``, not raised. ``cache``: a
-    :class:`~mdgd_pyg.frontend.cache.JobCache` (features keyed by the scan's content and the settings)."""
+    or the :func:`scene_voxel_and_spacing` (or the ``voxel_spacing`` the caller measured already).
+
+    ``points``: one source per scan, its points or a :class:`~mdgd_pyg.io.sources.ScanFile` that the job reads.
+    Scans whose features fail are listed in ``failed``, not raised. ``cache``: a
+    :class:`~mdgd_pyg.frontend.cache.JobCache` (features keyed by the scan's content, ``digests`` when given,
+    and the settings)."""
     n = len(points)
-    voxel, spacing = ((float(config.voxel_size), None) if config.voxel_size is not None
-                      else scene_voxel_and_spacing(points, config.job_threads()))
+    if config.voxel_size is not None:
+        voxel, spacing = float(config.voxel_size), None
+    else:
+        voxel, spacing = voxel_spacing or scene_voxel_and_spacing(points, config.job_threads())
     vps = list(viewpoints) if viewpoints is not None else [None] * n
     nrm = list(normals) if normals is not None else [None] * n
     threads = config.job_threads(executor)
@@ -125,7 +130,8 @@ def compute_scene_features(points: Sequence[np.ndarray], config: PipelineConfig,
     if cache is not None:
         from mdgd_pyg.frontend.cache import digest
 
-        keys = [digest("features", points[i], voxel, config.max_keypoints, config.seed + i,
+        content = list(digests) if digests is not None else [content_digest(load_points(p)) for p in points]
+        keys = [digest("features", content[i], voxel, config.max_keypoints, config.seed + i,
                        None if vps[i] is None else np.asarray(vps[i], dtype=np.float64),
                        None if nrm[i] is None else np.asarray(nrm[i])) for i in range(n)]
     out = cached_map_jobs(job, items, keys, "features", cache, executor, config.progress, "features")

@@ -1,12 +1,18 @@
-"""The read stage: the caller's scans (files, ``(K, 3)`` arrays, Open3D point clouds) as validated points.
+"""The read stage: the caller's scans (files, ``(K, 3)`` arrays, Open3D point clouds) as validated scan sources.
 
 Unreadable files, empty scans and scans without finite points are skipped with a note (``on_bad_input="skip"``)
 or raise (``"raise"``); rows with NaN/inf are dropped (note); the same file given twice is used once.
+
+Each input is read by a job (:func:`read_job`, on the run's executor when there is one) that validates it,
+digests its points and measures its voxel size and point spacing
+(:func:`~mdgd_pyg.frontend.descriptors.voxel_and_spacing`). A file's points are then dropped: what is kept is a
+:class:`~mdgd_pyg.io.sources.ScanFile` (path, digest, size) that the later jobs read again where they run, so the
+main process never holds every raw cloud (a kitchen fragment is 6 MB of float64; 400 of them would be 2.5 GB).
+Arrays and Open3D clouds are in the caller's memory already and stay as arrays.
 """
 
 from __future__ import annotations
 
-import hashlib
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -17,34 +23,56 @@ import numpy as np
 
 from mdgd_pyg.config import MIN_POINTS
 from mdgd_pyg.errors import ScanReadError
+from mdgd_pyg.io.sources import ScanFile, ScanSource, content_digest
 
-__all__ = ["ScanInputs", "read_inputs", "as_points", "input_label"]
+__all__ = ["ScanInputs", "ScanSummary", "read_job", "read_inputs", "as_points", "input_label"]
 
 
 @dataclass
 class ScanInputs:
-    """The usable inputs, in input order: ``points[k]`` (``(K, 3)`` float64) of input ``kept[k]``, named
-    ``names[k]``, with the caller's or the cloud's normals ``normals[k]`` (``None``: estimated)."""
+    """The usable inputs, in input order: ``sources[k]`` (a :class:`~mdgd_pyg.io.sources.ScanFile` or the
+    ``(K, 3)`` float64 points) of input ``kept[k]``, named ``names[k]``, with the caller's or the cloud's normals
+    ``normals[k]`` (``None``: estimated), the digest of its points ``digests[k]``, and its own voxel size and
+    point spacing ``voxels[k]``, ``spacings[k]`` (NaN where not measured or degenerate)."""
 
-    points: list[np.ndarray]
+    sources: list[ScanSource]
     normals: list[np.ndarray | None]
     names: list[str]
     kept: list[int]
     skipped: list[tuple[str, str]] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    digests: list[str] = field(default_factory=list)
+    voxels: list[float] = field(default_factory=list)
+    spacings: list[float] = field(default_factory=list)
 
     def check_enough(self) -> None:
         """Raise :class:`~mdgd_pyg.errors.ScanReadError` naming what was skipped when fewer than 2 scans are usable."""
-        if len(self.points) < 2:
+        if len(self.sources) < 2:
             why = "; ".join(r if r.startswith(f"{s}:") else f"{s}: {r}"  # readers' errors name the file already
                             for s, r in self.skipped if r != "duplicate")
-            raise ScanReadError(f"need at least 2 usable scans to register, got {len(self.points)}"
+            raise ScanReadError(f"need at least 2 usable scans to register, got {len(self.sources)}"
                                 + (f" ({why})" if why else ""))
 
     def select(self, keep: Sequence[int]) -> ScanInputs:
         """The inputs at positions ``keep`` (skips and notes kept)."""
-        return ScanInputs([self.points[i] for i in keep], [self.normals[i] for i in keep],
-                          [self.names[i] for i in keep], [self.kept[i] for i in keep], self.skipped, self.notes)
+        def pick(seq: list) -> list:
+            return [seq[i] for i in keep]
+
+        return ScanInputs(pick(self.sources), pick(self.normals), pick(self.names), pick(self.kept), self.skipped,
+                          self.notes, pick(self.digests), pick(self.voxels), pick(self.spacings))
+
+    def voxel_and_spacing(self) -> tuple[float, float]:
+        """The scene's voxel size and point spacing: the medians over the scans that gave them.
+
+        Raises:
+            ScanReadError: no scan has enough spread to derive a voxel size.
+        """
+        v = np.asarray(self.voxels, dtype=np.float64)
+        d = np.asarray(self.spacings, dtype=np.float64)
+        ok = np.isfinite(v) & np.isfinite(d)
+        if not ok.any():
+            raise ScanReadError("no scan has enough spread to derive a voxel size; pass voxel_size (--voxel-size)")
+        return float(np.median(v[ok])), float(np.median(d[ok]))
 
 
 def as_points(arr: Any, name: str) -> np.ndarray:
@@ -81,6 +109,7 @@ def input_label(item: Any, name: str) -> str:
 
 
 def _read_one(item: Any, label: str, notes: list[str]) -> tuple[np.ndarray, np.ndarray | None]:
+    """Points and normals (or ``None``) of one input, validated; the readers' warnings appended to ``notes``."""
     from mdgd_pyg.io.open3d_interop import cloud_arrays, is_open3d_cloud
     from mdgd_pyg.io.scans import read_scan
 
@@ -99,39 +128,86 @@ def _read_one(item: Any, label: str, notes: list[str]) -> tuple[np.ndarray, np.n
     return pts, normals
 
 
-def read_inputs(scans: Sequence[Any], names: Sequence[str] | None, on_bad_input: str) -> ScanInputs:
-    """Read and validate the inputs (see the module docstring); :meth:`ScanInputs.check_enough` says whether
-    enough of them are usable."""
+@dataclass(frozen=True)
+class ScanSummary:
+    """What the read stage keeps of one input: its ``source`` (a :class:`~mdgd_pyg.io.sources.ScanFile` for a
+    file), ``normals`` (arrays and clouds only), the ``digest`` of its points, its ``voxel`` size and point
+    ``spacing`` (NaN: not measured, or all points coincide) and the readers' ``notes``."""
+
+    source: ScanSource
+    normals: np.ndarray | None
+    digest: str
+    voxel: float
+    spacing: float
+    notes: tuple[str, ...]
+
+
+def read_job(item: Any, label: str, measure: bool = True, threads: int = 1) -> ScanSummary | ScanReadError:
+    """Read and validate one input (a path, an array or an Open3D cloud) and, with ``measure``, its voxel size and
+    point spacing (the spacing query on ``threads`` threads). A bad input is returned as the
+    :class:`~mdgd_pyg.errors.ScanReadError` naming it, not raised, so a worker's failure reaches the report."""
+    from mdgd_pyg.frontend.descriptors import voxel_and_spacing
+
+    notes: list[str] = []
+    try:
+        pts, normals = _read_one(item, label, notes)
+    except ScanReadError as err:
+        return err
+    voxel = spacing = float("nan")
+    if measure:
+        try:
+            voxel, spacing = voxel_and_spacing(pts, workers=threads)
+        except ScanReadError:  # all points coincide: reported when its features fail
+            pass
+    dig = content_digest(pts)
+    source = ScanFile(str(item), dig, len(pts)) if _is_path(item) else pts
+    return ScanSummary(source, normals, dig, voxel, spacing, tuple(notes))
+
+
+def read_inputs(scans: Sequence[Any], names: Sequence[str] | None, on_bad_input: str, measure: bool = True,
+                executor: Any = None, threads: int = 1, progress: bool = False) -> ScanInputs:
+    """Read and validate the inputs (see the module docstring), each by a :func:`read_job` (on ``executor``
+    when given; ``measure``: also their voxel sizes and spacings, on ``threads`` threads each);
+    :meth:`ScanInputs.check_enough` says whether enough of them are usable."""
+    from mdgd_pyg.frontend.stages import map_jobs
+
     names = list(names) if names is not None else default_names(scans)
     out = ScanInputs([], [], [], [])
     seen_paths: set[str] = set()
-    seen_content: dict[str, str] = {}
+    todo: list[int] = []
     for k, item in enumerate(scans):
-        name, label = names[k], input_label(item, names[k])
         if _is_path(item):
             key = str(Path(item).expanduser().resolve())
             if key in seen_paths:
+                label = input_label(item, names[k])
                 out.skipped.append((label, "duplicate"))
                 out.notes.append(f"{label}: given more than once; using it once")
                 continue
             seen_paths.add(key)
-        try:
-            pts, normals = _read_one(item, label, out.notes)
-        except ScanReadError as err:
+        todo.append(k)
+    summaries = map_jobs(read_job, [(scans[k], input_label(scans[k], names[k]), measure, threads) for k in todo],
+                         executor, progress, "read")
+    seen_content: dict[str, str] = {}
+    for k, res in zip(todo, summaries, strict=True):
+        name, label = names[k], input_label(scans[k], names[k])
+        if isinstance(res, ScanReadError):
             if on_bad_input == "raise":
-                raise
-            out.skipped.append((label, str(err)))
-            out.notes.append(f"skipped {err}")
+                raise res
+            out.skipped.append((label, str(res)))
+            out.notes.append(f"skipped {res}")
             continue
-        digest = hashlib.sha1(np.ascontiguousarray(pts).tobytes()).hexdigest()
-        if digest in seen_content:
-            out.notes.append(f"{label}: same points as {seen_content[digest]}; both kept (they register to the "
+        out.notes.extend(res.notes)  # e.g. "dropped 12 points with NaN/inf": keep them in the report
+        if res.digest in seen_content:
+            out.notes.append(f"{label}: same points as {seen_content[res.digest]}; both kept (they register to the "
                              "identity)")
-        seen_content.setdefault(digest, label)
+        seen_content.setdefault(res.digest, label)
         if name in out.names:  # the caller gave two inputs one name
             name = f"{name}_{k}"
-        out.points.append(pts)
-        out.normals.append(normals)
+        out.sources.append(res.source)
+        out.normals.append(res.normals)
         out.names.append(name)
         out.kept.append(k)
+        out.digests.append(res.digest)
+        out.voxels.append(res.voxel)
+        out.spacings.append(res.spacing)
     return out

@@ -81,9 +81,11 @@ def _features(inputs, scans, config: PipelineConfig, features, viewpoints, execu
         feats = [load_features_npz(features[k]) if isinstance(features[k], (str, Path)) else features[k]
                  for k in inputs.kept]
         voxel = config.voxel_size if config.voxel_size is not None else float(np.median([f.voxel_size for f in feats]))
-        return inputs, feats, float(voxel), None, [], None
+        return inputs, feats, float(voxel), None, [], _median_spacing(inputs)
     vps = [viewpoints[k] for k in inputs.kept] if viewpoints is not None else None
-    scene = compute_scene_features(inputs.points, config, vps, inputs.normals, executor, cache)
+    measured = inputs.voxel_and_spacing() if config.voxel_size is None else None
+    scene = compute_scene_features(inputs.sources, config, vps, inputs.normals, executor, cache, measured,
+                                   inputs.digests)
     notes = []
     for pos, err in scene.failed:  # e.g. a degenerate scan: too few points left after down-sampling
         label = str(scans[inputs.kept[pos]]) if isinstance(scans[inputs.kept[pos]], (str, Path)) else inputs.names[pos]
@@ -95,7 +97,15 @@ def _features(inputs, scans, config: PipelineConfig, features, viewpoints, execu
         _warn(notes)
         raise ScanReadError(f"need at least 2 usable scans to register, got {len(scene.kept)} after computing "
                             "features")
-    return inputs.select(scene.kept), scene.features, scene.voxel_size, scene.keys, notes, scene.spacing
+    spacing = scene.spacing if scene.spacing is not None else _median_spacing(inputs)
+    return inputs.select(scene.kept), scene.features, scene.voxel_size, scene.keys, notes, spacing
+
+
+def _median_spacing(inputs) -> float | None:
+    """The median point spacing the read stage measured, or ``None`` when it measured none."""
+    d = np.asarray(inputs.spacings, dtype=np.float64)
+    d = d[np.isfinite(d)]
+    return float(np.median(d)) if d.size else None
 
 
 def _records(pairs, stats, score, chosen, registered, transforms) -> list[PairRecord]:
@@ -202,8 +212,9 @@ def register_scans(
     _check(scans, config, names=names, features=features, viewpoints=viewpoints, ground_truth=ground_truth)
     ground_truth = _ground_truth(ground_truth)
     times, t_all = _StageTimes(), time.perf_counter()
-    with times("read"):
-        inputs = read_inputs(scans, names, config.on_bad_input)
+    with times("read"):  # each input read, checked and measured (voxel size, spacing), then only its path kept
+        inputs = read_inputs(scans, names, config.on_bad_input, measure=features is None or config.fine == "joint",
+                             executor=executor, threads=config.job_threads(executor), progress=config.progress)
         _warn(inputs.notes)
         inputs.check_enough()
     with times("features"):
@@ -244,19 +255,24 @@ def register_scans(
     component = stages.components(n, used)
     placed = np.bincount(component, minlength=n)[component] >= 2
     poses[~placed] = np.eye(4)
-    fine, quality = None, {}
+    fine, quality, fine_skipped = None, {}, []
     if config.fine == "joint":
-        with times("fine"):
-            fine, clouds = stages.fine_joint(inputs.points, poses, voxel, component, placed, inputs.names, used,
-                                             config, executor, spacing)
-        with times("quality"):  # the merged cloud's crispness: a measurement of the result, not registration
-            gt = None if ground_truth is None else ground_truth[inputs.kept]
-            fine = stages.fine_quality(fine, clouds, poses, voxel, component, placed, config, gt)
-            poses = fine.poses
-            quality = {"crispness": fine.crispness_after}
-            if fine.crispness_gt:
-                quality["crispness_gt"] = fine.crispness_gt
-        _warn(fine.notes)
+        try:
+            with times("fine"):
+                fine, clouds = stages.fine_joint(inputs.sources, poses, voxel, component, placed, inputs.names,
+                                                 used, config, executor, spacing)
+        except ScanReadError as err:  # a file changed or vanished since it was read: keep the global poses
+            fine, fine_skipped = None, [f"fine stage skipped, the poses are the global stage's: {err}"]
+            _warn(fine_skipped)
+        else:
+            with times("quality"):  # the merged cloud's crispness: a measurement of the result, not registration
+                gt = None if ground_truth is None else ground_truth[inputs.kept]
+                fine = stages.fine_quality(fine, clouds, poses, voxel, component, placed, config, gt)
+                poses = fine.poses
+                quality = {"crispness": fine.crispness_after}
+                if fine.crispness_gt:
+                    quality["crispness_gt"] = fine.crispness_gt
+            _warn(fine.notes)
     times["total"] = time.perf_counter() - t_all
     group_notes = _group_notes(inputs.names, placed, component)
     _warn(group_notes)
@@ -266,7 +282,7 @@ def register_scans(
         edges=graph.edge_index.numpy().copy(), times=dict(times), graph=graph,
         points=[np.asarray(f.points if getattr(f, "points", None) is not None else f.keypoints) for f in feats],
         voxel_size=float(voxel), scale=float(graph.scale.item()), overlap=score, skipped=inputs.skipped,
-        warnings=[*inputs.notes, *notes, *group_notes, *(fine.notes if fine else [])], config=config,
+        warnings=[*inputs.notes, *notes, *group_notes, *(fine.notes if fine else fine_skipped)], config=config,
         sources=[str(Path(scans[k]).expanduser().resolve()) if isinstance(scans[k], (str, Path)) else None
                  for k in inputs.kept],
         cache_dir=None if cache is None else str(Path(cache.root).resolve()), fine=fine, quality=quality,
