@@ -219,8 +219,9 @@ def method_fns(models: Models, methods: Sequence[str]) -> dict:
     return fns
 
 
-def run_synth(models: Models, caches, methods: Sequence[str], out_dir: Path) -> dict:
-    """``{(method, graph): {metric: mean over scenes, "seconds": mean}}``."""
+def run_synth(models: Models, caches, methods: Sequence[str], out_dir: Path, per_scene: bool = False) -> dict:
+    """``{(method, graph): {metric: mean over scenes, "seconds": mean}}``; ``per_scene``: also log each scene's
+    Full-graph RR / RE / TE per method."""
     fns = method_fns(models, methods)
     acc: dict[tuple[str, str], list[dict]] = {}
     for c in caches:
@@ -236,6 +237,9 @@ def run_synth(models: Models, caches, methods: Sequence[str], out_dir: Path) -> 
                 row["seconds"] = dt
                 row["edges"] = float(g.num_edges)
                 acc.setdefault((m, mode), []).append(row)
+                if per_scene and mode == "full":
+                    log(f"synth: {c.name} ({c.n} scans) full {m}: RR {row['rr'] * 100:.1f} %, RE {row['re_mean']:.2f}"
+                        f" / {row['re_median']:.2f} deg, TE median {row['te_median']:.2f} vox")
         log(f"synth: {c.name} done")
     return {key: {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]} for key, rows in acc.items()}
 
@@ -613,6 +617,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--rooms", type=int, default=None)
     ap.add_argument("--objects", type=int, default=None)
     ap.add_argument("--skip-open3d", action="store_true")
+    ap.add_argument("--per-scene", action="store_true", help="log each synthetic scene's Full-graph row per method")
     ap.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2],
                     help="measurement seeds of the semi-real Sparse seed table (default 0 1 2; none: skip it)")
     ap.add_argument("--cache-dir", type=Path, default=ROOT / "runs" / "cache")
@@ -635,8 +640,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     caches = load_held_out(held_out_specs(rooms, objects, models), args.cache_dir, models) if need_synth else []
     extra = [*ABLATIONS, *CONTROLS] if "ablation" in sections else []
     synth_methods = ["mdgd", *VARIANTS, *CLASSICAL, *PEERS, *extra]
-    synth = run_synth(models, caches, synth_methods, out_dir) if ("synth" in sections or "ablation" in sections) \
-        else None
+    synth = (run_synth(models, caches, synth_methods, out_dir, args.per_scene)
+             if ("synth" in sections or "ablation" in sections) else None)
     semi = None
     if ("semireal" in sections or "ablation" in sections) and have_data:
         semi_methods = ["mdgd", *VARIANTS, *CLASSICAL, *PEERS, *extra]

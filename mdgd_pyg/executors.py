@@ -21,9 +21,10 @@ import os
 from collections.abc import Callable, Iterable
 from typing import Any
 
-__all__ = ["LocalExecutor", "RayExecutor", "DaskExecutor", "make_executor", "EXECUTOR_KINDS"]
+__all__ = ["LocalExecutor", "RayExecutor", "DaskExecutor", "make_executor", "EXECUTOR_KINDS", "AUTO_LOCAL_SCANS"]
 
-EXECUTOR_KINDS = ("serial", "local", "ray", "dask")
+EXECUTOR_KINDS = ("auto", "serial", "local", "ray", "dask")
+AUTO_LOCAL_SCANS = 20  # --executor auto runs a local pool from this many scans (benchmarks/results/scale.md)
 
 
 class _Closing:
@@ -137,9 +138,14 @@ class DaskExecutor(_Closing):
             self._cluster = None
 
 
-def make_executor(spec: str | None, workers: int | None = None):
+def make_executor(spec: str | None, workers: int | None = None, n_scans: int | None = None):
     """An executor from a CLI value: ``serial`` / ``None`` (jobs in order in this process: returns ``None``),
-    ``local`` or ``local:N`` (N processes), ``ray`` or ``ray:ADDRESS``, ``dask`` or ``dask:ADDRESS``."""
+    ``local`` or ``local:N`` (N processes), ``ray`` or ``ray:ADDRESS``, ``dask`` or ``dask:ADDRESS``, or ``auto``
+    (the CLI's default): ``local`` on a machine with several cores for ``n_scans >= AUTO_LOCAL_SCANS``, else
+    serial (below it, starting the workers costs more than they save; benchmarks/results/scale.md)."""
+    if spec == "auto":
+        many = n_scans is not None and n_scans >= AUTO_LOCAL_SCANS
+        return LocalExecutor(workers) if many and (os.cpu_count() or 1) >= 2 else None
     if spec is None or spec == "serial":
         return None
     kind, _, rest = spec.partition(":")
@@ -149,4 +155,4 @@ def make_executor(spec: str | None, workers: int | None = None):
         return RayExecutor(rest or None, workers)
     if kind == "dask":
         return DaskExecutor(rest or None, workers)
-    raise ValueError(f"unknown executor {spec!r}: use serial, local[:N], ray[:ADDRESS] or dask[:ADDRESS]")
+    raise ValueError(f"unknown executor {spec!r}: use auto, serial, local[:N], ray[:ADDRESS] or dask[:ADDRESS]")

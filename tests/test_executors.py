@@ -49,6 +49,18 @@ def test_make_executor_parses_the_cli_values():
         make_executor("slurm")
 
 
+def test_auto_executor_is_serial_for_few_scans_and_a_local_pool_for_many(monkeypatch):
+    from mdgd_pyg.executors import AUTO_LOCAL_SCANS
+
+    monkeypatch.setattr("os.cpu_count", lambda: 2)
+    assert make_executor("auto", n_scans=AUTO_LOCAL_SCANS - 1) is None
+    assert make_executor("auto") is None  # unknown size: serial
+    many = make_executor("auto", n_scans=AUTO_LOCAL_SCANS)
+    assert isinstance(many, LocalExecutor) and many.workers == 2
+    monkeypatch.setattr("os.cpu_count", lambda: 1)
+    assert make_executor("auto", n_scans=10 * AUTO_LOCAL_SCANS) is None  # one core: nothing to gain
+
+
 def test_cli_refuses_an_unknown_executor_in_one_line(tmp_path, capsys):
     from mdgd_pyg.cli import main
 

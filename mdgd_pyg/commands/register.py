@@ -21,6 +21,7 @@ import warnings
 from pathlib import Path
 
 from mdgd_pyg.errors import MdgdError
+from mdgd_pyg.executors import AUTO_LOCAL_SCANS
 
 EXIT_OK, EXIT_FATAL, EXIT_PARTIAL = 0, 2, 3
 
@@ -53,10 +54,11 @@ def add_common_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cache-dir", type=Path, default=None,
                    help="keep features, matches and pairwise registrations here and reuse those of earlier runs with "
                         "the same scans and settings (a re-run, an interrupted run, --resume)")
-    p.add_argument("--executor", default="serial", metavar="KIND",
-                   help="where the per-scan and per-pair jobs run: serial (in this process, default), local[:N] (N "
-                        "worker processes), ray[:ADDRESS], dask[:ADDRESS] (a local cluster without an address); "
-                        "every executor gives the same poses")
+    p.add_argument("--executor", default="auto", metavar="KIND",
+                   help="where the per-scan and per-pair jobs run: auto (default: local from "
+                        f"{AUTO_LOCAL_SCANS} scans on a machine with several cores, else serial), serial (in this "
+                        "process), local[:N] (N worker processes), ray[:ADDRESS], dask[:ADDRESS] (a local cluster "
+                        "without an address); every executor gives the same poses")
     p.add_argument("--orient-normals", action=argparse.BooleanOptionalAction, default=True,
                    help="orient normals toward each scan's origin, where the sensor sits for scans in sensor "
                         "coordinates (default on; --no-orient-normals leaves their signs arbitrary, e.g. for "
@@ -114,7 +116,7 @@ def run_pipeline(inputs, args, command: str, **kwargs):
 
     seen: set[str] = set()
     try:
-        executor = make_executor(args.executor)
+        executor = make_executor(args.executor, n_scans=len(inputs))
     except (ValueError, ImportError) as err:
         raise MdgdError(f"--executor {args.executor}: {err}") from err
     with warnings.catch_warnings(record=True) as caught:
