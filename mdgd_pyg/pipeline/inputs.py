@@ -166,7 +166,7 @@ def read_job(item: Any, label: str, measure: bool = True, threads: int = 1) -> S
 
 def read_inputs(scans: Sequence[Any], names: Sequence[str] | None, on_bad_input: str, measure: bool = True,
                 executor: Any = None, threads: int = 1, progress: bool = False) -> ScanInputs:
-    """Read and validate the inputs (see the module docstring), each by a :func:`read_job` (on ``executor``
+    """Read and validate the inputs (see the module docstring), each by a :func:`read_job` (files on ``executor``
     when given; ``measure``: also their voxel sizes and spacings, on ``threads`` threads each);
     :meth:`ScanInputs.check_enough` says whether enough of them are usable."""
     from mdgd_pyg.frontend.stages import map_jobs
@@ -185,8 +185,16 @@ def read_inputs(scans: Sequence[Any], names: Sequence[str] | None, on_bad_input:
                 continue
             seen_paths.add(key)
         todo.append(k)
-    summaries = map_jobs(read_job, [(scans[k], input_label(scans[k], names[k]), measure, threads) for k in todo],
-                         executor, progress, "read")
+    def jobs(ks: list[int]) -> list[tuple]:
+        return [(scans[k], input_label(scans[k], names[k]), measure, threads) for k in ks]
+
+    # Files on the executor (a worker reads the file itself); arrays and clouds here (they are in memory already,
+    # and an Open3D cloud need not be picklable).
+    files = [k for k in todo if _is_path(scans[k])]
+    others = [k for k in todo if not _is_path(scans[k])]
+    done = dict(zip(files, map_jobs(read_job, jobs(files), executor, progress, "read"), strict=True))
+    done.update(zip(others, map_jobs(read_job, jobs(others)), strict=True))
+    summaries = [done[k] for k in todo]
     seen_content: dict[str, str] = {}
     for k, res in zip(todo, summaries, strict=True):
         name, label = names[k], input_label(scans[k], names[k])
