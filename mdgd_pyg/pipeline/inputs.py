@@ -192,7 +192,7 @@ def read_inputs(scans: Sequence[Any], names: Sequence[str] | None, on_bad_input:
     # and an Open3D cloud need not be picklable).
     files = [k for k in todo if _is_path(scans[k])]
     others = [k for k in todo if not _is_path(scans[k])]
-    done = dict(zip(files, map_jobs(read_job, jobs(files), executor, progress, "read"), strict=True))
+    done = dict(zip(files, map_jobs(read_job, jobs(files), executor, progress and bool(files), "read"), strict=True))
     done.update(zip(others, map_jobs(read_job, jobs(others)), strict=True))
     summaries = [done[k] for k in todo]
     seen_content: dict[str, str] = {}
