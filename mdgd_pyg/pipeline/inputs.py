@@ -160,7 +160,7 @@ def read_job(item: Any, label: str, measure: bool = True, threads: int = 1) -> S
         except ScanReadError:  # all points coincide: reported when its features fail
             pass
     dig = content_digest(pts)
-    source = ScanFile(str(item), dig, len(pts)) if _is_path(item) else pts
+    source = ScanFile(str(Path(item).expanduser().resolve()), dig, len(pts)) if _is_path(item) else pts
     return ScanSummary(source, normals, dig, voxel, spacing, tuple(notes))
 
 
