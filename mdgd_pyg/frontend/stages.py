@@ -21,10 +21,10 @@ from mdgd_pyg.errors import ScanReadError
 from mdgd_pyg.frontend.descriptors import ScanFeatures
 from mdgd_pyg.frontend.jobs import PairMatch, PairRegistration, features_job, match_job, register_job
 from mdgd_pyg.frontend.matching import MATCH_STAT_NAMES, Matches
-from mdgd_pyg.io.sources import ScanSource, content_digest, load_points
+from mdgd_pyg.io.sources import ScanSource, load_points, source_digest
 
 __all__ = ["map_jobs", "cached_map_jobs", "SceneFeatures", "PairStatistics", "scene_voxel_and_spacing",
-           "compute_scene_features", "match_scene_pairs", "register_scene_pairs", "Pair"]
+           "median_voxel_and_spacing", "compute_scene_features", "match_scene_pairs", "register_scene_pairs", "Pair"]
 
 Pair = tuple[int, int]  # an unordered pair of scan indices, i < j
 
@@ -85,9 +85,22 @@ def scene_voxel_and_spacing(points: Sequence[ScanSource], workers: int = 1) -> t
             continue
         sizes.append(v)
         spacings.append(d)
-    if not sizes:
+    return median_voxel_and_spacing(sizes, spacings)
+
+
+def median_voxel_and_spacing(voxels: Sequence[float], spacings: Sequence[float]) -> tuple[float, float]:
+    """The scene's voxel size and point spacing from per-scan ones: medians over the scans that have both (NaN
+    marks a scan without: not measured, or degenerate).
+
+    Raises:
+        ScanReadError: no scan has them.
+    """
+    v = np.asarray(voxels, dtype=np.float64)
+    d = np.asarray(spacings, dtype=np.float64)
+    ok = np.isfinite(v) & np.isfinite(d)
+    if not ok.any():
         raise ScanReadError("no scan has enough spread to derive a voxel size; pass voxel_size (--voxel-size)")
-    return float(np.median(sizes)), float(np.median(spacings))
+    return float(np.median(v[ok])), float(np.median(d[ok]))
 
 
 @dataclass
@@ -130,7 +143,7 @@ def compute_scene_features(points: Sequence[ScanSource], config: PipelineConfig,
     if cache is not None:
         from mdgd_pyg.frontend.cache import digest
 
-        content = list(digests) if digests is not None else [content_digest(load_points(p)) for p in points]
+        content = list(digests) if digests is not None else [source_digest(p) for p in points]
         keys = [digest("features", content[i], voxel, config.max_keypoints, config.seed + i,
                        None if vps[i] is None else np.asarray(vps[i], dtype=np.float64),
                        None if nrm[i] is None else np.asarray(nrm[i])) for i in range(n)]

@@ -18,7 +18,7 @@ import numpy as np
 
 from mdgd_pyg.errors import ScanReadError
 
-__all__ = ["ScanFile", "ScanSource", "content_digest", "load_points"]
+__all__ = ["ScanFile", "ScanSource", "content_digest", "load_points", "source_digest"]
 
 
 def content_digest(points: np.ndarray) -> str:
@@ -62,3 +62,8 @@ def load_points(source: ScanSource) -> np.ndarray:
     if isinstance(source, ScanFile):
         return source.load()
     return np.asarray(source, dtype=np.float64)
+
+
+def source_digest(source: ScanSource) -> str:
+    """:func:`content_digest` of a source's points (a :class:`ScanFile` has it already: the file is not read)."""
+    return source.digest if isinstance(source, ScanFile) else content_digest(source)

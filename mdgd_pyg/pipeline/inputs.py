@@ -67,12 +67,9 @@ class ScanInputs:
         Raises:
             ScanReadError: no scan has enough spread to derive a voxel size.
         """
-        v = np.asarray(self.voxels, dtype=np.float64)
-        d = np.asarray(self.spacings, dtype=np.float64)
-        ok = np.isfinite(v) & np.isfinite(d)
-        if not ok.any():
-            raise ScanReadError("no scan has enough spread to derive a voxel size; pass voxel_size (--voxel-size)")
-        return float(np.median(v[ok])), float(np.median(d[ok]))
+        from mdgd_pyg.frontend.stages import median_voxel_and_spacing
+
+        return median_voxel_and_spacing(self.voxels, self.spacings)
 
 
 def as_points(arr: Any, name: str) -> np.ndarray:

@@ -103,9 +103,10 @@ def _features(inputs, scans, config: PipelineConfig, features, viewpoints, execu
 
 def _median_spacing(inputs) -> float | None:
     """The median point spacing the read stage measured, or ``None`` when it measured none."""
-    d = np.asarray(inputs.spacings, dtype=np.float64)
-    d = d[np.isfinite(d)]
-    return float(np.median(d)) if d.size else None
+    try:
+        return inputs.voxel_and_spacing()[1]
+    except ScanReadError:
+        return None
 
 
 def _records(pairs, stats, score, chosen, registered, transforms) -> list[PairRecord]:
