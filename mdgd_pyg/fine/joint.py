@@ -159,12 +159,10 @@ class _Level:
     def pairs(self, P: np.ndarray, group: np.ndarray, active: np.ndarray, d: float) -> list[tuple[int, int]]:
         lo, hi = self.world_boxes(P)
         idx = np.flatnonzero(active)
-        out = []
-        for x, a in enumerate(idx):
-            for b in idx[x + 1:]:
-                if group[a] == group[b] and np.all(lo[a] <= hi[b] + d) and np.all(lo[b] <= hi[a] + d):
-                    out.append((int(a), int(b)))
-        return out
+        lo, hi, grp = lo[idx], hi[idx], np.asarray(group)[idx]
+        meet = (lo[:, None] <= hi[None] + d).all(2) & (lo[None] <= hi[:, None] + d).all(2)  # boxes within d
+        x, y = np.nonzero(np.triu(meet & (grp[:, None] == grp[None]), 1))
+        return [(int(idx[a]), int(idx[b])) for a, b in zip(x, y, strict=True)]
 
     def associate(self, a: int, b: int, P: np.ndarray, d: float) -> _Corr:
         """Scan ``b``'s sample matched into scan ``a`` within ``d`` at the poses ``P``."""

@@ -45,14 +45,15 @@ def refine_jointly(points: Sequence[ScanSource], poses: np.ndarray, voxel_size: 
                    placed: np.ndarray, names: Sequence[str] | None = None,
                    graph_pairs: set[tuple[int, int]] | None = None, executor: Any = None, threads: int = 1,
                    settings: JointSettings | None = None, levels: int = 4, progress: bool = False,
-                   spacing: float | None = None) -> tuple[FineResult, FineClouds]:
+                   spacing: float | None = None, solve_threads: int | None = None) -> tuple[FineResult, FineClouds]:
     """Joint fine registration of the scans' own ``points`` (``N`` arrays ``(K_i, 3)``, or
     :class:`~mdgd_pyg.io.sources.ScanFile` sources that the pyramid jobs read) from ``poses``: the result and the
     finest clouds (for :func:`measure_crispness`).
 
     Resolutions: ``v, v/2, ...`` down to the data's point spacing ``spacing`` (by default the median of three
     placed scans', :func:`~mdgd_pyg.fine.clouds.fine_scales`; the pipeline passes the one its voxel size came
-    from)."""
+    from). ``threads`` run each pyramid job; ``solve_threads`` associate the pairs of the joint solve, which runs
+    in this process while the ``executor`` idles (default: ``threads`` without an executor, else 1)."""
     from mdgd_pyg.frontend.stages import map_jobs
 
     cfg = settings or JointSettings()
@@ -68,8 +69,10 @@ def refine_jointly(points: Sequence[ScanSource], poses: np.ndarray, voxel_size: 
                         progress, "fine")
     roots = gauge_roots(poses, group, placed)
     cache: dict = {}  # the finest level's trees and normals, for the crispness too
+    if solve_threads is None:
+        solve_threads = threads if executor is None else 1
     res = joint_refine(pyramids, poses, scales, group, placed, roots, names, graph_pairs, cfg, cache,
-                       threads=threads if executor is None else 1)
+                       threads=solve_threads)
     return res, FineClouds([p.points[-1].astype(np.float64) for p in pyramids], cache)
 
 

@@ -19,7 +19,8 @@ import numpy as np
 
 __all__ = ["JobCache", "CACHE_VERSION", "digest"]
 
-CACHE_VERSION = 2  # 2: a scan is keyed by the SHA-1 of its points (mdgd_pyg.io.sources.content_digest)
+CACHE_VERSION = 3  # 2: a scan is keyed by the SHA-1 of its points (mdgd_pyg.io.sources.content_digest); 3: the
+# pairwise ICP matches at most ICP_MAX_POINTS source points
 
 
 def digest(*parts: Any) -> str:

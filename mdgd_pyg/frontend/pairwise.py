@@ -30,7 +30,11 @@ seeded); 1 when ``n < 2``. Fewer than 3 matches or no 3-inlier hypothesis gives 
 ``ipr = 1`` and the reason, never NaN.
 
 **ICP** (``icp=True``, off by default): point-to-plane ICP (Open3D) of the down-sampled clouds, started at the
-refined ``T``, correspondence distance ``tau``; ICR/IPR are then measured at the ICP pose.
+refined ``T``, correspondence distance ``tau``; ICR/IPR are then measured at the ICP pose. At most
+``ICP_MAX_POINTS`` of scan b's points (a seeded random subset) are matched into all of scan a's: the source's
+queries are the ICP's cost (on generated room fragments of 11-17 k points at 5 cm, 100 ms a pair with all of them,
+37 ms with 4000, the median pair error unchanged; ``benchmarks/results/scale.md``), and the joint fine stage
+refines the poses on the full clouds afterwards.
 """
 
 from __future__ import annotations
@@ -46,7 +50,9 @@ from mdgd_pyg.frontend.descriptors import ScanFeatures
 from mdgd_pyg.frontend.matching import Matches
 from mdgd_pyg.geometry import quaternion_to_matrix, se3_apply, weighted_procrustes
 
-__all__ = ["PairResult", "register_pair", "kabsch_batched", "median_nn_distance"]
+__all__ = ["ICP_MAX_POINTS", "PairResult", "register_pair", "kabsch_batched", "median_nn_distance"]
+
+ICP_MAX_POINTS = 5000  # source points of the pairwise ICP (see the module docstring)
 
 
 @dataclass
@@ -220,6 +226,7 @@ def register_pair(
     seed: int = 0,
     clique: np.ndarray | None = None,
     icp: bool = False,
+    icp_max_points: int | None = None,
     scan_a: ScanFeatures | None = None,
     scan_b: ScanFeatures | None = None,
 ) -> PairResult:
@@ -235,6 +242,8 @@ def register_pair(
             :func:`~mdgd_pyg.frontend.matching.geometric_consistency`); their Procrustes pose is one more
             hypothesis.
         icp: refine with point-to-plane ICP on ``scan_a.points/normals`` and ``scan_b.points`` (both needed).
+        icp_max_points: at most this many of ``scan_b.points`` in the ICP (seeded by ``seed``; default
+            ``ICP_MAX_POINTS``, ``0``: all of them).
 
     Returns:
         :class:`PairResult`; ``ok = False`` (``T = I``, ``icr = 0``, ``ipr = 1``) with < 3 matches or when no
@@ -269,7 +278,8 @@ def register_pair(
     if icp:
         if scan_a is None or scan_b is None or scan_a.points is None or scan_b.points is None:
             raise ValueError("icp=True needs scan_a and scan_b with down-sampled points and normals")
-        T = _icp(scan_a, scan_b, T, tau)
+        cap = ICP_MAX_POINTS if icp_max_points is None else icp_max_points
+        T = _icp(scan_a, scan_b, T, tau, cap, seed)
     inl = _residuals(T, src, dst) < tau
     n = int(inl.sum())
     return PairResult(T, n / m, _ipr(dst[inl], src[inl] @ T[:3, :3].T + T[:3, 3], plane_factor * voxel_size, seed),
@@ -287,7 +297,8 @@ def _ipr(pa: np.ndarray, pb: np.ndarray, dist: float, seed: int) -> float:
     return len(idx) / (2 * len(pa))
 
 
-def _icp(scan_a: ScanFeatures, scan_b: ScanFeatures, T: np.ndarray, dist: float) -> np.ndarray:
+def _icp(scan_a: ScanFeatures, scan_b: ScanFeatures, T: np.ndarray, dist: float, max_points: int = 0,
+         seed: int = 0) -> np.ndarray:
     import open3d as o3d
 
     reg = o3d.pipelines.registration
@@ -296,7 +307,10 @@ def _icp(scan_a: ScanFeatures, scan_b: ScanFeatures, T: np.ndarray, dist: float)
         target.normals = o3d.utility.Vector3dVector(scan_a.normals.astype(np.float64))
     else:
         target.estimate_normals()
-    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scan_b.points.astype(np.float64)))
+    src = scan_b.points
+    if max_points and len(src) > max_points:
+        src = src[np.sort(np.random.default_rng(seed).choice(len(src), max_points, replace=False))]
+    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(src, dtype=np.float64)))
     res = reg.registration_icp(source, target, dist, T, reg.TransformationEstimationPointToPlane(),
                                reg.ICPConvergenceCriteria(max_iteration=30))
     return np.asarray(res.transformation, dtype=np.float64).copy()

@@ -226,7 +226,7 @@ def fine_joint(points: Sequence[np.ndarray], poses: np.ndarray, voxel_size: floa
 
     return refine_jointly(points, poses, voxel_size, component, placed, names, set(used), executor,
                           config.job_threads(executor), JointSettings(seed=config.seed),
-                          progress=config.progress, spacing=spacing)
+                          progress=config.progress, spacing=spacing, solve_threads=config.job_threads(None))
 
 
 def fine_quality(fine, clouds, poses: np.ndarray, voxel_size: float, component: np.ndarray, placed: np.ndarray,
