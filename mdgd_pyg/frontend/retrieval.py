@@ -11,18 +11,29 @@ scans, so the matching stage costs ``O(N m)`` pair jobs instead of ``N (N - 1) /
 Tried on two unrelated 3-scan box worlds (``tests/test_retrieval.py``): the tf-idf histogram separated the worlds
 at K = 16-256 words; VLAD (residual sums, power- and L2-normalised, also intra-normalised) and plain square-root
 histograms did not (cross-world cosines as high as within-world ones).
+
+**The screen** (``screen > 0``, :func:`screen_scores`): the bag of words alone confuses scans of similar places
+(rooms with the same furniture kinds, an object seen from all sides), so it only picks a wide shortlist, each scan's
+``shortlist`` most similar scans, and a cheap version of the full matching ranks that: every shortlisted pair's
+mutual nearest neighbours and consistency clique on a seeded random ``screen`` keypoints of each scan (500 of 2500:
+1/25 of the matching's distance work), scored like the full matches (:func:`~mdgd_pyg.graph.scores.
+count_overlap_score`). Each scan's ``m`` best-screened pairs are its candidates. The shortlist and the screen are
+``O(N shortlist)`` small jobs; ``benchmarks/results/retrieval.md`` measures their recall and time.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
 
 from mdgd_pyg.frontend.descriptors import ScanFeatures
 
-__all__ = ["bow_descriptors", "candidate_pairs", "retrieval_recall"]
+__all__ = ["bow_descriptors", "shortlist_pairs", "screen_job", "screen_scores", "candidate_pairs",
+           "retrieval_recall"]
 
 
 def _kmeans(x: torch.Tensor, k: int, iterations: int, generator: torch.Generator) -> torch.Tensor:
@@ -53,19 +64,109 @@ def bow_descriptors(features: Sequence[ScanFeatures], words: int = 64, sample: i
     return torch.nn.functional.normalize(tf * idf, dim=1).numpy()
 
 
-def candidate_pairs(features: Sequence[ScanFeatures], m: int, words: int = 64,
+def _all_pairs(n: int) -> list[tuple[int, int]]:
+    return [(i, j) for i in range(n) for j in range(i + 1, n)]
+
+
+def _top_m(score: np.ndarray, m: int) -> list[tuple[int, int]]:
+    """Each row's ``m`` largest entries of ``score (N, N)`` (diagonal excluded) as sorted unordered pairs."""
+    sim = torch.as_tensor(np.asarray(score, dtype=np.float64)).clone()
+    sim.fill_diagonal_(-float("inf"))
+    nbr = torch.argsort(-sim, dim=1, stable=True)[:, :m]
+    return sorted({(min(u, int(w)), max(u, int(w))) for u in range(len(sim)) for w in nbr[u]})
+
+
+def shortlist_pairs(features: Sequence[ScanFeatures], m: int, words: int = 64,
                     seed: int = 0) -> list[tuple[int, int]]:
     """Sorted unordered pairs ``(i, j)``, ``i < j``: each scan with its ``m`` most similar scans by
     :func:`bow_descriptors` (all pairs when ``m >= N - 1``)."""
     n = len(features)
     if m >= n - 1:
-        return [(i, j) for i in range(n) for j in range(i + 1, n)]
-    v = torch.as_tensor(bow_descriptors(features, words=words, seed=seed))
-    sim = v @ v.T
-    sim.fill_diagonal_(-float("inf"))
-    nbr = torch.argsort(-sim, dim=1, stable=True)[:, :m]
-    pairs = {(min(u, int(w)), max(u, int(w))) for u in range(n) for w in nbr[u]}
-    return sorted(pairs)
+        return _all_pairs(n)
+    v = bow_descriptors(features, words=words, seed=seed)
+    return _top_m(v @ v.T, m)
+
+
+@dataclass(frozen=True)
+class ScreenSample:
+    """A scan's share of the screen: ``descriptors (S, D)`` and ``keypoints (S, 3)`` of a seeded random ``S``
+    of its keypoints."""
+
+    descriptors: np.ndarray
+    keypoints: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.descriptors)
+
+
+def screen_sample(feat: ScanFeatures, size: int, seed: int) -> ScreenSample:
+    """:class:`ScreenSample` of at most ``size`` of ``feat``'s keypoints (all of them when it has fewer)."""
+    k = len(feat.descriptors)
+    idx = np.arange(k) if k <= size else np.sort(np.random.default_rng(seed).choice(k, size, replace=False))
+    return ScreenSample(np.ascontiguousarray(np.asarray(feat.descriptors, dtype=np.float32)[idx]),
+                        np.ascontiguousarray(np.asarray(feat.keypoints, dtype=np.float64)[idx]))
+
+
+def screen_job(a: ScreenSample, partners: Sequence[ScreenSample], voxel_size: float) -> np.ndarray:
+    """``(len(partners), 2)``: mutual matches and consistency-clique size of ``a`` with each partner (one job per
+    scan, so an executor ships each sample once per scan rather than once per pair)."""
+    from mdgd_pyg.frontend.jobs import limit_threads
+    from mdgd_pyg.frontend.matching import geometric_consistency, mutual_nn
+
+    out = np.zeros((len(partners), 2))
+    with limit_threads(1):
+        for k, b in enumerate(partners):
+            mt = mutual_nn(a.descriptors, b.descriptors)
+            out[k] = len(mt), geometric_consistency(a.keypoints, b.keypoints, mt, voxel_size).clique_size
+    return out
+
+
+def screen_scores(features: Sequence[ScanFeatures], pairs: Sequence[tuple[int, int]], voxel_size: float,
+                  size: int = 500, seed: int = 0, executor: Any = None) -> np.ndarray:
+    """``(N, N)`` symmetric screen score of ``pairs`` (:func:`~mdgd_pyg.graph.scores.count_overlap_score` of the
+    sub-sampled matches; 0 for pairs not screened), the jobs on ``executor`` when given."""
+    from mdgd_pyg.frontend.stages import map_jobs
+    from mdgd_pyg.graph.scores import count_overlap_score
+
+    n = len(features)
+    samples = [screen_sample(f, size, seed + u) for u, f in enumerate(features)]
+    by_scan: dict[int, list[int]] = {}
+    for i, j in pairs:
+        by_scan.setdefault(i, []).append(j)
+    rows = sorted(by_scan)
+    found = map_jobs(screen_job, [(samples[i], [samples[j] for j in by_scan[i]], voxel_size) for i in rows],
+                     executor)
+    n_matches, clique = np.zeros((n, n)), np.zeros((n, n))
+    for i, got in zip(rows, found, strict=True):
+        for j, (c, q) in zip(by_scan[i], got, strict=True):
+            n_matches[i, j] = n_matches[j, i] = c
+            clique[i, j] = clique[j, i] = q
+    score = count_overlap_score(n_matches, clique, np.array([len(s) for s in samples]))
+    return 0.5 * (score + score.T)
+
+
+def candidate_pairs(features: Sequence[ScanFeatures], m: int, words: int = 64, seed: int = 0,
+                    screen: int = 0, shortlist: int | None = None, voxel_size: float | None = None,
+                    executor: Any = None) -> list[tuple[int, int]]:
+    """Sorted unordered pairs ``(i, j)``, ``i < j``: each scan with its ``m`` best partners (all pairs when
+    ``m >= N - 1``).
+
+    ``screen = 0``: the ``m`` most similar scans by :func:`bow_descriptors`. ``screen > 0``: the ``m`` best by
+    :func:`screen_scores` on ``screen`` keypoints per scan, among each scan's ``shortlist`` (default ``3 m``) most
+    similar by the bag of words (needs ``voxel_size``, the consistency tolerance's unit)."""
+    n = len(features)
+    if m >= n - 1:
+        return _all_pairs(n)
+    if screen <= 0:
+        return shortlist_pairs(features, m, words, seed)
+    if voxel_size is None:
+        raise ValueError("candidate_pairs: the screen needs the voxel size")
+    wide = shortlist_pairs(features, max(m, shortlist if shortlist is not None else 3 * m), words, seed)
+    score = screen_scores(features, wide, voxel_size, screen, seed, executor)
+    allowed = np.zeros((n, n), dtype=bool)
+    for i, j in wide:
+        allowed[i, j] = allowed[j, i] = True
+    return _top_m(np.where(allowed, score, -1.0), m)
 
 
 def retrieval_recall(candidates: Sequence[tuple[int, int]], reference: Sequence[tuple[int, int]]) -> float:
