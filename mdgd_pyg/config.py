@@ -57,6 +57,9 @@ class PipelineConfig:
             would prune few pairs), ``m = 3 k`` above. Not the default yet: on a generated floor of 4 rooms (100
             scans) ``m = 30`` left 0.74 of the same-room pairs within 2° / 0.1 m, all pairs 1.00
             (``benchmarks/results/scale.md``).
+        screen: keypoints per scan of the retrieval's matching screen, which ranks each scan's ``3 m``
+            bag-of-words neighbours before its ``m`` candidates are kept (:mod:`mdgd_pyg.frontend.retrieval`); 0: the
+            bag of words alone.
         threads: torch and Open3D threads inside each pairwise-registration / ICP job (1: Open3D's ICP is only
             reproducible with one thread).
         feature_threads: threads of each job whose result does not depend on them: features and the fine stage's
@@ -86,6 +89,7 @@ class PipelineConfig:
     prune_voxels: float = 2.0
     prune_range_voxels: float = 8.0
     candidates: int | str = "all"
+    screen: int = 500
     threads: int = 1
     feature_threads: int = 0
     progress: bool = True
@@ -103,6 +107,8 @@ class PipelineConfig:
             raise ValueError(f"voxel_size must be > 0, got {self.voxel_size}")
         if not (self.candidates in ("all", "auto") or (isinstance(self.candidates, int) and self.candidates >= 1)):
             raise ValueError(f"candidates must be 'all', 'auto' or a positive int, got {self.candidates!r}")
+        if self.screen < 0:
+            raise ValueError(f"screen must be >= 0 keypoints (0: no screen), got {self.screen}")
         if self.threads < 1 or self.feature_threads < 0:
             raise ValueError(f"threads must be >= 1 and feature_threads >= 0, got {self.threads}, "
                              f"{self.feature_threads}")

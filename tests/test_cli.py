@@ -37,6 +37,19 @@ def test_register_orients_normals_unless_told_not_to():
     assert parse(["register", "a.ply", "--out", "o", "--no-orient-normals"]).orient_normals is False
 
 
+def test_candidates_option_takes_all_auto_or_a_count(capsys):
+    from mdgd_pyg.cli import build_parser
+
+    parse = build_parser().parse_args
+    assert parse(["register", "a.ply", "--out", "o"]).candidates == "all"
+    assert parse(["register", "a.ply", "--out", "o", "--candidates", "auto"]).candidates == "auto"
+    assert parse(["register", "a.ply", "--out", "o", "--candidates", "25"]).candidates == 25
+    for bad in ("0", "many"):
+        with pytest.raises(SystemExit):
+            parse(["register", "a.ply", "--out", "o", "--candidates", bad])
+        assert "--candidates" in capsys.readouterr().err
+
+
 def test_register_needs_out(tmp_path, capsys):
     assert run_cli(["register", str(tmp_path / "x.ply")]) == 2
     assert "--out" in capsys.readouterr().err

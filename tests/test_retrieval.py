@@ -9,7 +9,7 @@ from test_pipeline import box_scans
 
 from mdgd_pyg.config import PipelineConfig
 from mdgd_pyg.frontend.jobs import features_job
-from mdgd_pyg.frontend.retrieval import candidate_pairs, retrieval_recall
+from mdgd_pyg.frontend.retrieval import candidate_pairs, retrieval_recall, screen_scores
 from mdgd_pyg.pipeline import register_scans
 
 FAST = dict(voxel_size=0.05, max_keypoints=1000, progress=False)
@@ -28,6 +28,20 @@ def test_bag_of_words_retrieves_the_scans_of_the_same_world(two_worlds):
     assert set(cand) == WITHIN
     assert retrieval_recall(cand, sorted(WITHIN)) == 1.0 and retrieval_recall(cand, [(0, 3)]) == 0.0
     assert len(candidate_pairs(feats, 5)) == 15  # m >= N - 1: every pair
+
+
+def test_the_screen_ranks_the_shortlist_by_sub_sampled_matches(two_worlds):
+    feats = [features_job(s, 0.05, 1000, i, np.zeros(3)) for i, s in enumerate(two_worlds)]
+    score = screen_scores(feats, [(i, j) for i in range(6) for j in range(i + 1, 6)], 0.05, size=300)
+    assert np.allclose(score, score.T) and (np.diag(score) == 0).all()
+    for i, j in WITHIN:  # every pair of one world scores above every pair across the worlds
+        assert score[i, j] > max(score[a, b] for a in range(3) for b in range(3, 6))
+    assert set(candidate_pairs(feats, 2, screen=300, voxel_size=0.05)) == WITHIN
+    # the shortlist bounds what is screened: a pair outside it is never a candidate
+    short = candidate_pairs(feats, 1, screen=300, shortlist=1, voxel_size=0.05)
+    assert set(short) <= set(candidate_pairs(feats, 1)) | {(j, i) for i, j in candidate_pairs(feats, 1)}
+    with pytest.raises(ValueError, match="voxel size"):
+        candidate_pairs(feats, 2, screen=300)
 
 
 def test_a_run_on_candidates_matches_only_them_and_places_both_worlds(two_worlds):

@@ -20,6 +20,7 @@ import sys
 import warnings
 from pathlib import Path
 
+from mdgd_pyg.config import AUTO_ALL_PAIRS
 from mdgd_pyg.errors import MdgdError
 from mdgd_pyg.executors import AUTO_LOCAL_SCANS
 
@@ -32,6 +33,19 @@ GRAPH_CHOICES = ("sparse", "full", "pruned")
 EPILOG = """bad input: unreadable/empty/non-finite files are skipped with a warning; scans that overlap nothing are
 reported as not placed. Exit code 0: all registered; 3: results written, but some inputs skipped or not placed;
 2: nothing could be done."""
+
+
+def candidates_arg(value: str) -> int | str:
+    """``--candidates``: ``all``, ``auto`` or a positive number of candidates per scan."""
+    if value in ("all", "auto"):
+        return value
+    try:
+        m = int(value)
+    except ValueError:
+        m = 0
+    if m < 1:
+        raise argparse.ArgumentTypeError(f"expected all, auto or a positive number per scan, got {value!r}")
+    return m
 
 
 def add_common_options(p: argparse.ArgumentParser) -> None:
@@ -51,6 +65,10 @@ def add_common_options(p: argparse.ArgumentParser) -> None:
                         "synchronise again) or off")
     p.add_argument("--max-keypoints", type=int, default=5000, help="keypoints per scan (default %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default %(default)s)")
+    p.add_argument("--candidates", type=candidates_arg, default="all", metavar="M",
+                   help="which pairs get matched: all (default), M (each scan's M best partners by a global "
+                        "descriptor and a matching screen: O(N M) work), or auto (all pairs up to "
+                        f"{AUTO_ALL_PAIRS} scans, M = 3k above)")
     p.add_argument("--cache-dir", type=Path, default=None,
                    help="keep features, matches and pairwise registrations here and reuse those of earlier runs with "
                         "the same scans and settings (a re-run, an interrupted run, --resume)")
@@ -125,6 +143,7 @@ def run_pipeline(inputs, args, command: str, **kwargs):
             result = register_scans(
                 inputs, voxel_size=args.voxel_size, max_keypoints=args.max_keypoints, k=args.k, graph=args.graph,
                 sync=args.sync, overlap=args.overlap, seed=args.seed, progress=not args.quiet, fine=args.fine,
+                candidates=getattr(args, "candidates", "all"),
                 viewpoints="origin" if args.orient_normals else None, executor=executor,
                 cache=getattr(args, "cache_dir", None), **kwargs,
             )  # fmt: skip

@@ -14,15 +14,19 @@ histograms did not (cross-world cosines as high as within-world ones).
 
 **The screen** (``screen > 0``, :func:`screen_scores`): the bag of words alone confuses scans of similar places
 (rooms with the same furniture kinds, an object seen from all sides), so it only picks a wide shortlist, each scan's
-``shortlist`` most similar scans, and a cheap version of the full matching ranks that: every shortlisted pair's
-mutual nearest neighbours and consistency clique on a seeded random ``screen`` keypoints of each scan (500 of 2500:
-1/25 of the matching's distance work), scored like the full matches (:func:`~mdgd_pyg.graph.scores.
-count_overlap_score`). Each scan's ``m`` best-screened pairs are its candidates. The shortlist and the screen are
-``O(N shortlist)`` small jobs; ``benchmarks/results/retrieval.md`` measures their recall and time.
+``shortlist`` most similar scans, and a cheap version of the full matching ranks that: for a shortlisted pair
+``(i, j)``, the mutual nearest neighbours between all of scan i's keypoint descriptors and a seeded random
+``screen`` of scan j's (500 of 2500: 1/5 of the matching's distance work), and their consistency clique, scored like
+the full matches (:func:`~mdgd_pyg.graph.scores.count_overlap_score`). Sampling one side only keeps every full
+mutual match whose sampled end was drawn (a fifth of them), where sampling both sides keeps a twenty-fifth: on a
+generated 4-room folder the one-sided screen kept 0.93 of the overlapping top-10 pairs at ``m = 30``, the two-sided
+one 0.89 (``benchmarks/results/retrieval.md``). Each scan's ``m`` best-screened pairs are its candidates. The
+shortlist and the screen are ``O(N shortlist)`` work, one job per scan.
 """
 
 from __future__ import annotations
 
+import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -108,8 +112,9 @@ def screen_sample(feat: ScanFeatures, size: int, seed: int) -> ScreenSample:
 
 
 def screen_job(a: ScreenSample, partners: Sequence[ScreenSample], voxel_size: float) -> np.ndarray:
-    """``(len(partners), 2)``: mutual matches and consistency-clique size of ``a`` with each partner (one job per
-    scan, so an executor ships each sample once per scan rather than once per pair)."""
+    """``(len(partners), 2)``: mutual matches and consistency-clique size of ``a`` (a scan's keypoints) with each
+    partner's sample (one job per scan, so an executor ships each scan's keypoints once rather than once per
+    pair)."""
     from mdgd_pyg.frontend.jobs import limit_threads
     from mdgd_pyg.frontend.matching import geometric_consistency, mutual_nn
 
@@ -123,19 +128,22 @@ def screen_job(a: ScreenSample, partners: Sequence[ScreenSample], voxel_size: fl
 
 def screen_scores(features: Sequence[ScanFeatures], pairs: Sequence[tuple[int, int]], voxel_size: float,
                   size: int = 500, seed: int = 0, executor: Any = None) -> np.ndarray:
-    """``(N, N)`` symmetric screen score of ``pairs`` (:func:`~mdgd_pyg.graph.scores.count_overlap_score` of the
-    sub-sampled matches; 0 for pairs not screened), the jobs on ``executor`` when given."""
+    """``(N, N)`` symmetric screen score of ``pairs`` ``(i, j)``: all of scan i's keypoints against ``size`` of scan
+    j's (:func:`~mdgd_pyg.graph.scores.count_overlap_score` of those matches; 0 for pairs not screened), one job per
+    scan i on ``executor`` when given."""
     from mdgd_pyg.frontend.stages import map_jobs
     from mdgd_pyg.graph.scores import count_overlap_score
 
     n = len(features)
-    samples = [screen_sample(f, size, seed + u) for u, f in enumerate(features)]
+    # seeded by the scan's own keypoints, not its index: a scan gets the same sample in any folder (--resume)
+    samples = [screen_sample(f, size, seed + zlib.crc32(np.ascontiguousarray(f.keypoints).tobytes()))
+               for f in features]
     by_scan: dict[int, list[int]] = {}
     for i, j in pairs:
         by_scan.setdefault(i, []).append(j)
     rows = sorted(by_scan)
-    found = map_jobs(screen_job, [(samples[i], [samples[j] for j in by_scan[i]], voxel_size) for i in rows],
-                     executor)
+    whole = {i: screen_sample(features[i], len(features[i].descriptors), 0) for i in rows}
+    found = map_jobs(screen_job, [(whole[i], [samples[j] for j in by_scan[i]], voxel_size) for i in rows], executor)
     n_matches, clique = np.zeros((n, n)), np.zeros((n, n))
     for i, got in zip(rows, found, strict=True):
         for j, (c, q) in zip(by_scan[i], got, strict=True):

@@ -224,7 +224,7 @@ def register_scans(
         _warn(notes)
     n = len(feats)
     with times("candidates"):
-        candidates = stages.candidate_pairs(feats, config)
+        candidates = stages.candidate_pairs(feats, config, voxel, executor)
     with times("matching"):
         matches, stats = match_scene_pairs(feats, candidates, voxel, config, executor, cache, keys)
     with times("overlap"):

@@ -42,16 +42,18 @@ def _score(overlap: str | Callable, stats: PairStatistics, features: Sequence[Sc
     return np.asarray(predict_overlap(stats), dtype=np.float64)
 
 
-def candidate_pairs(features: Sequence[ScanFeatures], config: PipelineConfig) -> list[Pair]:
-    """The pairs to match, sorted: all of them, or each scan's ``m`` most similar scans by a global descriptor
-    (:meth:`~mdgd_pyg.config.PipelineConfig.candidates_per_scan`, :mod:`mdgd_pyg.frontend.retrieval`)."""
+def candidate_pairs(features: Sequence[ScanFeatures], config: PipelineConfig, voxel_size: float,
+                    executor: Any = None) -> list[Pair]:
+    """The pairs to match, sorted: all of them, or each scan's ``m`` best partners by a global descriptor and the
+    matching screen (:meth:`~mdgd_pyg.config.PipelineConfig.candidates_per_scan`, ``config.screen``,
+    :mod:`mdgd_pyg.frontend.retrieval`)."""
     n = len(features)
     m = config.candidates_per_scan(n)
     if m is None:
         return [(i, j) for i in range(n) for j in range(i + 1, n)]
     from mdgd_pyg.frontend.retrieval import candidate_pairs as retrieve
 
-    return retrieve(features, m, seed=config.seed)
+    return retrieve(features, m, seed=config.seed, screen=config.screen, voxel_size=voxel_size, executor=executor)
 
 
 def overlap_scores(stats: PairStatistics, features: Sequence[ScanFeatures],
