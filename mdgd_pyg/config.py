@@ -51,12 +51,11 @@ class PipelineConfig:
         ransac_iterations, ransac_confidence: RANSAC's stopping rule.
         prune_voxels, prune_range_voxels: the Pruned rule (LMPR's 5 cm of 20 cm at 2.5 cm voxels, scaled to the
             voxel size; docs/method.md §12.2).
-        candidates: which pairs get matched: ``"all"`` (default); an int ``m``: each scan with its ``m`` most
-            similar scans by a global descriptor (:mod:`mdgd_pyg.frontend.retrieval`), so matching costs
-            ``O(N m)``; ``"auto"``: all pairs up to ``AUTO_ALL_PAIRS`` scans (where ``m = 3 k`` candidates per scan
-            would prune few pairs), ``m = 3 k`` above. Not the default yet: on a generated floor of 4 rooms (100
-            scans) ``m = 30`` left 0.74 of the same-room pairs within 2° / 0.1 m, all pairs 1.00
-            (``benchmarks/results/scale.md``).
+        candidates: which pairs get matched: ``"auto"`` (default): all pairs up to ``AUTO_ALL_PAIRS`` scans, each
+            scan's ``m = 3 k`` best partners above (a bag-of-words shortlist ranked by a matching screen,
+            :mod:`mdgd_pyg.frontend.retrieval`), so matching costs ``O(N m)``; ``"all"``: every pair; an int ``m``:
+            ``m`` candidates per scan at any size. On a generated floor of 4 rooms (100 scans), ``m = 30`` placed
+            every same-room pair within 2° / 0.1 m, as all pairs did (``benchmarks/results/scale.md``).
         screen: keypoints per scan of the retrieval's matching screen, which ranks each scan's ``3 m``
             bag-of-words neighbours before its ``m`` candidates are kept (:mod:`mdgd_pyg.frontend.retrieval`); 0: the
             bag of words alone.
@@ -88,7 +87,7 @@ class PipelineConfig:
     ransac_confidence: float = 0.999
     prune_voxels: float = 2.0
     prune_range_voxels: float = 8.0
-    candidates: int | str = "all"
+    candidates: int | str = "auto"
     screen: int = 500
     threads: int = 1
     feature_threads: int = 0

@@ -41,8 +41,8 @@ def test_candidates_option_takes_all_auto_or_a_count(capsys):
     from mdgd_pyg.cli import build_parser
 
     parse = build_parser().parse_args
-    assert parse(["register", "a.ply", "--out", "o"]).candidates == "all"
-    assert parse(["register", "a.ply", "--out", "o", "--candidates", "auto"]).candidates == "auto"
+    assert parse(["register", "a.ply", "--out", "o"]).candidates == "auto"
+    assert parse(["register", "a.ply", "--out", "o", "--candidates", "all"]).candidates == "all"
     assert parse(["register", "a.ply", "--out", "o", "--candidates", "25"]).candidates == 25
     for bad in ("0", "many"):
         with pytest.raises(SystemExit):

@@ -57,7 +57,8 @@ def test_a_run_on_candidates_matches_only_them_and_places_both_worlds(two_worlds
 
 
 def test_auto_matches_every_pair_of_small_sets():
-    assert PipelineConfig().candidates_per_scan(500) is None  # the default matches every pair
+    assert PipelineConfig(candidates="all").candidates_per_scan(500) is None
+    assert PipelineConfig().candidates_per_scan(60) is None and PipelineConfig().candidates_per_scan(61) == 30
     c = PipelineConfig(candidates="auto")
     assert c.candidates_per_scan(60) is None and c.candidates_per_scan(61) == 30
     assert PipelineConfig(candidates=4).candidates_per_scan(10) == 4

@@ -65,10 +65,10 @@ def add_common_options(p: argparse.ArgumentParser) -> None:
                         "synchronise again) or off")
     p.add_argument("--max-keypoints", type=int, default=5000, help="keypoints per scan (default %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default %(default)s)")
-    p.add_argument("--candidates", type=candidates_arg, default="all", metavar="M",
-                   help="which pairs get matched: all (default), M (each scan's M best partners by a global "
-                        "descriptor and a matching screen: O(N M) work), or auto (all pairs up to "
-                        f"{AUTO_ALL_PAIRS} scans, M = 3k above)")
+    p.add_argument("--candidates", type=candidates_arg, default="auto", metavar="M",
+                   help=f"which pairs get matched: auto (default: all pairs up to {AUTO_ALL_PAIRS} scans, each "
+                        "scan's 3k best partners above), all, or M (each scan's M best partners by a global "
+                        "descriptor and a matching screen: O(N M) work)")
     p.add_argument("--cache-dir", type=Path, default=None,
                    help="keep features, matches and pairwise registrations here and reuse those of earlier runs with "
                         "the same scans and settings (a re-run, an interrupted run, --resume)")
@@ -143,7 +143,7 @@ def run_pipeline(inputs, args, command: str, **kwargs):
             result = register_scans(
                 inputs, voxel_size=args.voxel_size, max_keypoints=args.max_keypoints, k=args.k, graph=args.graph,
                 sync=args.sync, overlap=args.overlap, seed=args.seed, progress=not args.quiet, fine=args.fine,
-                candidates=getattr(args, "candidates", "all"),
+                candidates=getattr(args, "candidates", "auto"),
                 viewpoints="origin" if args.orient_normals else None, executor=executor,
                 cache=getattr(args, "cache_dir", None), **kwargs,
             )  # fmt: skip

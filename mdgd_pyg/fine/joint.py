@@ -28,6 +28,7 @@ finest-level objective at the result is higher than at the global poses.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -179,9 +180,21 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
                      a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), 1)
 
 
+@dataclass
+class _Hessian:
+    """The block-sparse Gauss-Newton matrix: ``diag (n, 6, 6)`` and the pair blocks ``off[(a, b)] (6, 6)``,
+    ``a != b`` (the ``(b, a)`` block is its transpose). A pair block exists only for overlapping scans, so memory
+    and the solve grow with the pairs, not with ``n^2``."""
+
+    diag: np.ndarray
+    off: dict
+
+
 def _normal_equations(corrs: Sequence[_Corr], P: np.ndarray, n: int, c: float):
-    """``H (6n, 6n)``, ``g (6n,)`` and the robust cost at ``P`` (left perturbations about the world origin)."""
-    H = np.zeros((n, n, 6, 6))
+    """``H`` (:class:`_Hessian` of ``6n x 6n``), ``g (n, 6)`` and the robust cost at ``P`` (left perturbations
+    about the world origin)."""
+    Hd = np.zeros((n, 6, 6))
+    off: dict = {}
     g = np.zeros((n, 6))
     cost = 0.0
     for cr in corrs:
@@ -195,13 +208,17 @@ def _normal_equations(corrs: Sequence[_Corr], P: np.ndarray, n: int, c: float):
         Ja = np.concatenate((_cross(nw, xb - xa) - _cross(xa, nw), -nw), 1)  # d r / d xi_a
         Jb = np.concatenate((_cross(xb, nw), nw), 1)  # d r / d xi_b
         wJa, wJb = Ja * w[:, None], Jb * w[:, None]
-        H[a, a] += Ja.T @ wJa
-        H[b, b] += Jb.T @ wJb
-        H[a, b] += Ja.T @ wJb
-        H[b, a] += Jb.T @ wJa
+        Hd[a] += Ja.T @ wJa
+        Hd[b] += Jb.T @ wJb
+        if (a, b) in off:
+            off[(a, b)] += Ja.T @ wJb
+        elif (b, a) in off:
+            off[(b, a)] += Jb.T @ wJa
+        else:
+            off[(a, b)] = Ja.T @ wJb
         g[a] += wJa.T @ r
         g[b] += wJb.T @ r
-    return H, g, cost
+    return _Hessian(Hd, off), g, cost
 
 
 def _degenerate_prior(Hkk: np.ndarray, centre: np.ndarray, radius: float, ratio: float):
@@ -230,19 +247,37 @@ def _degenerate_prior(Hkk: np.ndarray, centre: np.ndarray, radius: float, ratio:
     return prior, axes
 
 
-def _solve(H: np.ndarray, g: np.ndarray, free: np.ndarray, lam: float) -> np.ndarray:
-    """The damped Gauss-Newton step ``(n, 6)`` of the ``free`` nodes (zero for the others)."""
+def _solve(H: _Hessian, g: np.ndarray, free: np.ndarray, lam: float) -> np.ndarray:
+    """The damped Gauss-Newton step ``(n, 6)`` of the ``free`` nodes (zero for the others): a sparse solve of the
+    free nodes' blocks (SuperLU), so a floor of many separate rooms or a long corridor costs what its pairs cost."""
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import spsolve
+
     idx = np.flatnonzero(free)
     m = len(idx)
-    A = H[np.ix_(idx, idx)].transpose(0, 2, 1, 3).reshape(6 * m, 6 * m)
+    pos = np.full(len(free), -1)
+    pos[idx] = np.arange(m)
+    blocks = [(pos[k], pos[k], H.diag[k]) for k in idx]
+    for (a, b), B in H.off.items():
+        if pos[a] >= 0 and pos[b] >= 0:
+            blocks += [(pos[a], pos[b], B), (pos[b], pos[a], B.T)]
+    r6, c6 = np.meshgrid(np.arange(6), np.arange(6), indexing="ij")
+    rows = np.concatenate([6 * i + r6.ravel() for i, _, _ in blocks])
+    cols = np.concatenate([6 * j + c6.ravel() for _, j, _ in blocks])
+    A = sp.csc_matrix((np.concatenate([B.ravel() for _, _, B in blocks]), (rows, cols)), shape=(6 * m, 6 * m))
+    d = A.diagonal()
+    A = A + sp.diags(lam * np.maximum(d, 1e-12 * max(d.max(), 1e-300)), format="csc")
     b = g[idx].reshape(-1)
-    d = np.diag(A).copy()
-    A = A + lam * np.diag(np.maximum(d, 1e-12 * max(d.max(), 1e-300)))
     step = np.zeros_like(g)
-    try:
-        step[idx] = -np.linalg.solve(A, b).reshape(m, 6)
-    except np.linalg.LinAlgError:
-        step[idx] = -np.linalg.lstsq(A, b, rcond=None)[0].reshape(m, 6)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # SuperLU's MatrixRankWarning: handled below
+        try:
+            x = spsolve(A, b)
+        except RuntimeError:  # exactly singular
+            x = np.full(len(b), np.nan)
+    if not np.all(np.isfinite(x)):
+        x = np.linalg.lstsq(A.toarray(), b, rcond=None)[0]
+    step[idx] = -x.reshape(m, 6)
     return step
 
 
@@ -341,9 +376,9 @@ def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Seq
                 H, g, cost = _normal_equations(corrs, P, n, c)
                 for k in np.flatnonzero(free):
                     centre_k = P[k, :3, :3] @ pyramids[k].points[level].mean(0) + P[k, :3, 3]
-                    prior, axes = _degenerate_prior(H[k, k], centre_k, pyramids[k].radius, cfg.degenerate)
+                    prior, axes = _degenerate_prior(H.diag[k], centre_k, pyramids[k].radius, cfg.degenerate)
                     if prior is not None:
-                        H[k, k] += prior
+                        H.diag[k] += prior
                         weak[k] = axes
                 for _ in range(6):
                     step = _solve(H, g, free, lam)
