@@ -216,6 +216,32 @@ def test_pipeline_modes(object_scene):
     assert joint.quality["crispness"]["median"] <= 1.1 * joint.quality["crispness_gt"]["median"]
 
 
+def test_sparse_solve_equals_the_dense_one_on_the_free_nodes():
+    from mdgd_pyg.fine.joint import _Hessian, _solve
+
+    rng = np.random.default_rng(0)
+    n = 5
+    J = rng.normal(size=(n, 40, 6))
+    diag = np.einsum("kmi,kmj->kij", J, J) + 0.1 * np.eye(6)
+    off = {(0, 1): 0.05 * rng.normal(size=(6, 6)), (3, 1): 0.05 * rng.normal(size=(6, 6)),
+           (2, 4): 0.05 * rng.normal(size=(6, 6))}
+    g = rng.normal(size=(n, 6))
+    free = np.array([True, True, False, True, True])  # node 2 held: its blocks leave the system
+    dense = np.zeros((n, n, 6, 6))
+    for k in range(n):
+        dense[k, k] = diag[k]
+    for (a, b), B in off.items():
+        dense[a, b], dense[b, a] = B, B.T
+    idx = np.flatnonzero(free)
+    A = dense[np.ix_(idx, idx)].transpose(0, 2, 1, 3).reshape(6 * len(idx), -1)
+    lam = 1e-3
+    A = A + lam * np.diag(np.diag(A))
+    want = np.zeros((n, 6))
+    want[idx] = -np.linalg.solve(A, g[idx].ravel()).reshape(-1, 6)
+    got = _solve(_Hessian(diag, off), g, free, lam)
+    assert np.allclose(got, want, atol=1e-10) and (got[2] == 0).all()
+
+
 def test_settings_are_frozen():
     with pytest.raises(AttributeError):
         JointSettings().samples = 3
