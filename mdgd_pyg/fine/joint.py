@@ -247,37 +247,74 @@ def _degenerate_prior(Hkk: np.ndarray, centre: np.ndarray, radius: float, ratio:
     return prior, axes
 
 
-def _solve(H: _Hessian, g: np.ndarray, free: np.ndarray, lam: float) -> np.ndarray:
-    """The damped Gauss-Newton step ``(n, 6)`` of the ``free`` nodes (zero for the others): a sparse solve of the
-    free nodes' blocks (SuperLU), so a floor of many separate rooms or a long corridor costs what its pairs cost."""
-    import scipy.sparse as sp
+DENSE_SOLVE_NODES = 250  # a connected group of free scans up to this size is solved densely (6 x 250 = 1500 rows)
+
+
+def _solve_system(A, b: np.ndarray) -> np.ndarray:
+    """``A x = b`` for a dense array or a sparse matrix ``A``; least squares where ``A`` is singular."""
+    if isinstance(A, np.ndarray):
+        try:
+            return np.linalg.solve(A, b)
+        except np.linalg.LinAlgError:
+            return np.linalg.lstsq(A, b, rcond=None)[0]
     from scipy.sparse.linalg import spsolve
 
-    idx = np.flatnonzero(free)
-    m = len(idx)
-    pos = np.full(len(free), -1)
-    pos[idx] = np.arange(m)
-    blocks = [(pos[k], pos[k], H.diag[k]) for k in idx]
-    for (a, b), B in H.off.items():
-        if pos[a] >= 0 and pos[b] >= 0:
-            blocks += [(pos[a], pos[b], B), (pos[b], pos[a], B.T)]
-    r6, c6 = np.meshgrid(np.arange(6), np.arange(6), indexing="ij")
-    rows = np.concatenate([6 * i + r6.ravel() for i, _, _ in blocks])
-    cols = np.concatenate([6 * j + c6.ravel() for _, j, _ in blocks])
-    A = sp.csc_matrix((np.concatenate([B.ravel() for _, _, B in blocks]), (rows, cols)), shape=(6 * m, 6 * m))
-    d = A.diagonal()
-    A = A + sp.diags(lam * np.maximum(d, 1e-12 * max(d.max(), 1e-300)), format="csc")
-    b = g[idx].reshape(-1)
-    step = np.zeros_like(g)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # SuperLU's MatrixRankWarning: handled below
         try:
-            x = spsolve(A, b)
+            x = spsolve(A.tocsc(), b)
         except RuntimeError:  # exactly singular
             x = np.full(len(b), np.nan)
-    if not np.all(np.isfinite(x)):
-        x = np.linalg.lstsq(A.toarray(), b, rcond=None)[0]
-    step[idx] = -x.reshape(m, 6)
+    return x if np.all(np.isfinite(x)) else np.linalg.lstsq(A.toarray(), b, rcond=None)[0]
+
+
+def _solve(H: _Hessian, g: np.ndarray, free: np.ndarray, lam: float) -> np.ndarray:
+    """The damped Gauss-Newton step ``(n, 6)`` of the ``free`` nodes (zero for the others).
+
+    The free scans fall into groups that share no pair block (the rooms of a floor, the separately registered
+    groups); each is its own system: dense up to ``DENSE_SOLVE_NODES`` scans, sparse (SuperLU) above. So a floor of
+    many rooms costs what its rooms cost, not ``(6 n)^3``."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    idx = np.flatnonzero(free)
+    step = np.zeros_like(g)
+    if len(idx) == 0:
+        return step
+    pos = np.full(len(free), -1)
+    pos[idx] = np.arange(len(idx))
+    keys = [k for k in H.off if pos[k[0]] >= 0 and pos[k[1]] >= 0]
+    ea = np.array([pos[a] for a, _ in keys], dtype=np.int64)
+    eb = np.array([pos[b] for _, b in keys], dtype=np.int64)
+    off = np.array([H.off[k] for k in keys]).reshape(-1, 6, 6)
+    # every block once per direction: (row node, column node, 6 x 6) in the free nodes' numbering
+    bi = np.concatenate((np.arange(len(idx)), ea, eb))
+    bj = np.concatenate((np.arange(len(idx)), eb, ea))
+    bv = np.concatenate((H.diag[idx], off, off.transpose(0, 2, 1)))
+    ncomp, label = connected_components(sp.coo_matrix((np.ones(len(ea)), (ea, eb)), shape=(len(idx),) * 2),
+                                        directed=False)
+    order = np.argsort(label[bi], kind="stable")
+    starts = np.searchsorted(label[bi][order], np.arange(ncomp + 1))
+    for c in range(ncomp):
+        nodes = np.flatnonzero(label == c)  # free-node numbering
+        local = np.full(len(idx), -1)
+        local[nodes] = np.arange(len(nodes))
+        sel = order[starts[c]:starts[c + 1]]
+        li, lj, vals, k = local[bi[sel]], local[bj[sel]], bv[sel], len(nodes)
+        if k <= DENSE_SOLVE_NODES:
+            A4 = np.zeros((k, k, 6, 6))
+            A4[li, lj] = vals
+            A = A4.transpose(0, 2, 1, 3).reshape(6 * k, 6 * k)
+            d = np.diag(A).copy()
+            A[np.diag_indices(6 * k)] += lam * np.maximum(d, 1e-12 * max(d.max(), 1e-300))
+        else:
+            r6, c6 = np.meshgrid(np.arange(6), np.arange(6), indexing="ij")
+            rows = (6 * li[:, None] + r6.ravel()).ravel()
+            cols = (6 * lj[:, None] + c6.ravel()).ravel()
+            A = sp.csc_matrix((vals.reshape(-1), (rows, cols)), shape=(6 * k, 6 * k))
+            d = A.diagonal()
+            A = A + sp.diags(lam * np.maximum(d, 1e-12 * max(d.max(), 1e-300)), format="csc")
+        step[idx[nodes]] = -_solve_system(A, g[idx[nodes]].reshape(-1)).reshape(-1, 6)
     return step
 
 
