@@ -3,8 +3,8 @@ r"""End-to-end multiview registration of a set of scans: :func:`register_scans`,
 1. **read** (:mod:`~mdgd_pyg.pipeline.inputs`): files (PLY, PCD, XYZ, NPY), ``(K, 3)`` arrays or Open3D point
    clouds; bad inputs skipped with a warning (or raised).
 2. **features** (:func:`~mdgd_pyg.frontend.stages.compute_scene_features`): keypoints + FPFH per scan.
-3. **candidates** (:func:`~mdgd_pyg.pipeline.stages.candidate_pairs`): all pairs, or each scan's most similar
-   scans by a global descriptor (``candidates``); **matching**
+3. **candidates** (:func:`~mdgd_pyg.pipeline.stages.candidate_pairs`): all pairs (up to 60 scans by default),
+   or each scan's best partners by a global descriptor and a matching screen (``candidates``); **matching**
    (:func:`~mdgd_pyg.frontend.stages.match_scene_pairs`): mutual nearest neighbours of the candidate pairs, their
    statistics and a pose-free consistency clique.
 4. **overlap**: a per-pair score that ranks the pairs (``"count"``, ``"learned"`` or a callable).
