@@ -17,7 +17,7 @@ histograms did not (cross-world cosines as high as within-world ones).
 ``shortlist`` most similar scans, and a cheap version of the full matching ranks that: for a shortlisted pair
 ``(i, j)``, the mutual nearest neighbours between all of scan i's keypoint descriptors and a seeded random
 ``screen`` of scan j's (500 of 2500: 1/5 of the matching's distance work), and their consistency clique, scored like
-the full matches (:func:`~mdgd_pyg.graph.scores.count_overlap_score`). Sampling one side only keeps every full
+the full matches (:func:`~mdgd_pyg.frontend.matching.count_overlap_score`). Sampling one side only keeps every full
 mutual match whose sampled end was drawn (a fifth of them), where sampling both sides keeps a twenty-fifth: on a
 generated 4-room folder the one-sided screen kept 0.93 of the overlapping top-10 pairs at ``m = 30``, the two-sided
 one 0.89 (``benchmarks/results/retrieval.md``). Each scan's ``m`` best-screened pairs are its candidates. The
@@ -129,10 +129,10 @@ def screen_job(a: ScreenSample, partners: Sequence[ScreenSample], voxel_size: fl
 def screen_scores(features: Sequence[ScanFeatures], pairs: Sequence[tuple[int, int]], voxel_size: float,
                   size: int = 500, seed: int = 0, executor: Any = None) -> np.ndarray:
     """``(N, N)`` symmetric screen score of ``pairs`` ``(i, j)``: all of scan i's keypoints against ``size`` of scan
-    j's (:func:`~mdgd_pyg.graph.scores.count_overlap_score` of those matches; 0 for pairs not screened), one job per
-    scan i on ``executor`` when given."""
+    j's (:func:`~mdgd_pyg.frontend.matching.count_overlap_score` of those matches; 0 for pairs not screened), one
+    job per scan i on ``executor`` when given."""
+    from mdgd_pyg.frontend.matching import count_overlap_score
     from mdgd_pyg.frontend.stages import map_jobs
-    from mdgd_pyg.graph.scores import count_overlap_score
 
     n = len(features)
     # seeded by the scan's own keypoints, not its index: a scan gets the same sample in any folder (--resume)
