@@ -40,6 +40,12 @@ class PipelineConfig:
         on_bad_input: ``"skip"`` (warn and go on) or ``"raise"`` for unreadable / empty / non-finite scans.
         icp: refine each registered pair by point-to-plane ICP on the down-sampled clouds.
         min_inliers: a registered pair enters the pose graph only with at least this many RANSAC inliers.
+        free_space: a registered pair whose pose puts more than this fraction of one scan's points in the space the
+            other scan's sensor saw through (:mod:`mdgd_pyg.frontend.visibility`, docs/method.md §17) is left out
+            of the pose graph ("free-space conflict"); 0 (default): measured and reported, never used. It needs
+            scans in sensor coordinates (``viewpoints``): on RGB-D fragments it rejected look-alike rooms joined
+            at a corner (0.05 kept 662 of 662 right pairs and rejected 125 of 132 cross-room ones on a generated
+            floor), but where the frame's origin is not the sensor (the Stanford bunny) right pairs reach 0.40.
         bridge: sparse graph only: when the registered pairs leave the scans in several groups, also try the
             best-scoring pairs between groups (at most ``k_eff`` per group and round).
         fine: the last stage, from the synchronised poses: ``"joint"`` (default; every overlapping pair, not only
@@ -79,6 +85,7 @@ class PipelineConfig:
     on_bad_input: str = "skip"
     icp: bool = True
     min_inliers: int = MIN_INLIERS
+    free_space: float = 0.0
     bridge: bool = True
     fine: str = "joint"
     refine: int = 1
@@ -106,6 +113,8 @@ class PipelineConfig:
             raise ValueError(f"voxel_size must be > 0, got {self.voxel_size}")
         if not (self.candidates in ("all", "auto") or (isinstance(self.candidates, int) and self.candidates >= 1)):
             raise ValueError(f"candidates must be 'all', 'auto' or a positive int, got {self.candidates!r}")
+        if not 0.0 <= self.free_space <= 1.0:
+            raise ValueError(f"free_space must be a fraction in [0, 1] (0: off), got {self.free_space}")
         if self.screen < 0:
             raise ValueError(f"screen must be >= 0 keypoints (0: no screen), got {self.screen}")
         if self.threads < 1 or self.feature_threads < 0:

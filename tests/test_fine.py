@@ -111,6 +111,28 @@ def test_min_fraction_leaves_out_weak_pairs(object_scene):
     assert res.iterations == 0 and all(st != "refined" for st in res.status)
 
 
+def test_strongest_keeps_each_scans_best_pairs():
+    from mdgd_pyg.fine.joint import _strongest
+
+    pairs = [(0, 1), (0, 2), (0, 3), (1, 2)]
+    # scan 0's best is (0, 2); scan 1's (0, 1); scan 2's (0, 2); scan 3's only pair (0, 3): (1, 2) is nobody's best
+    assert _strongest(pairs, [5, 9, 1, 3], 1) == [True, True, True, False]
+    assert _strongest(pairs, [5, 9, 1, 3], 0) == [True] * 4
+    assert _strongest(pairs, [5, 9, 1, 3], 3) == [True] * 4
+
+
+def test_max_partners_bounds_the_pairs(object_scene):
+    """Every two of the 6 object views overlap (15 pairs); two partners each leave at most 12, and the
+    refinement still recovers the poses."""
+    s, gt = object_scene
+    start = _perturb(gt, 1.0, 2 * s.voxel_size, seed=1)
+    full = _run(s.scans, start, s.voxel_size)
+    one = _run(s.scans, start, s.voxel_size, settings=JointSettings(max_partners=2))
+    assert len(one.pairs) <= 12 < len(full.pairs)
+    re, te = relative_errors(one.poses, gt)
+    assert np.max(re) < 0.5 and np.max(te) < s.voxel_size, (re, te)
+
+
 def test_ground_truth_stays_where_it_is(object_scene):
     """Started at the ground truth (noise-free poses), the stage moves no scan by more than its noise allows, and
     the merged cloud is no less crisp (the stage is undone when an independent sample says it is worse)."""

@@ -81,6 +81,11 @@ def add_common_options(p: argparse.ArgumentParser) -> None:
                    help="orient normals toward each scan's origin, where the sensor sits for scans in sensor "
                         "coordinates (default on; --no-orient-normals leaves their signs arbitrary, e.g. for "
                         "clouds whose origin is not a viewpoint)")
+    p.add_argument("--free-space", type=float, default=0.0, metavar="F",
+                   help="leave out a registered pair that puts more than this fraction of one scan's points in "
+                        "space the other scan's sensor saw as empty (look-alike places joined wrongly), e.g. 0.05 "
+                        "for RGB-D fragments or laser scans in sensor coordinates; needs --orient-normals' "
+                        "viewpoints at the scans' origins (default 0: measured, reported, not used)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--no-figure", action="store_true", help="do not draw overview.png")
     p.add_argument("--no-html", action="store_true", help="do not write report.html (the interactive page)")
@@ -143,7 +148,7 @@ def run_pipeline(inputs, args, command: str, **kwargs):
             result = register_scans(
                 inputs, voxel_size=args.voxel_size, max_keypoints=args.max_keypoints, k=args.k, graph=args.graph,
                 sync=args.sync, overlap=args.overlap, seed=args.seed, progress=not args.quiet, fine=args.fine,
-                candidates=getattr(args, "candidates", "auto"),
+                candidates=getattr(args, "candidates", "auto"), free_space=getattr(args, "free_space", 0.0),
                 viewpoints="origin" if args.orient_normals else None, executor=executor,
                 cache=getattr(args, "cache_dir", None), **kwargs,
             )  # fmt: skip

@@ -57,6 +57,9 @@ class JointSettings:
     every two views' boxes meet, 0.1 cut the stage from 61 s to 41 s and lowered its errors (0.42 / 0.39 -> 0.39 /
     0.37 of the floor); on the handheld room it raised the translation ratio from 1.09 to 1.12 (weak pairs there
     hold the drift), so it is off by default.
+    max_partners: a pair counts only if it is among the ``max_partners`` best-matched pairs (most correspondences)
+    of one of its scans (0: every pair). This bounds the stage's pairs by ``N * max_partners``, so its cost grows
+    with the scans and not with how many of them share a place (every view of a turntable, many scans of a room).
     tol, tol_coarse: the finest / the coarser levels' convergence threshold on the largest step (rotation times
     scan radius, or translation): a coarse level only has to bring the next one into its basin.
     degenerate: a direction of a scan's normal equations whose eigenvalue is below this fraction of the largest
@@ -72,6 +75,7 @@ class JointSettings:
     inner_steps: int = 1
     min_corr: int = 30
     min_fraction: float = 0.0
+    max_partners: int = 20
     tol: float = 0.02
     tol_coarse: float = 0.1
     degenerate: float = 1e-2
@@ -172,6 +176,22 @@ class _Level:
         dist, k = self.trees[a].query(q @ T[:3, :3].T + T[:3, 3], k=1, distance_upper_bound=d)
         hit = np.isfinite(dist)
         return _Corr(a, b, self.pts[a][k[hit]], self.nrm[a][k[hit]], q[hit])
+
+
+def _strongest(pairs: Sequence[tuple[int, int]], counts: Sequence[int], per_scan: int) -> list[bool]:
+    """Which of ``pairs`` are among the ``per_scan`` highest ``counts`` of one of their two scans (ties: the
+    earlier pair); all of them when ``per_scan`` is 0."""
+    keep = [per_scan <= 0] * len(pairs)
+    if per_scan <= 0:
+        return keep
+    mine: dict[int, list[int]] = {}
+    for k, (a, b) in enumerate(pairs):
+        mine.setdefault(a, []).append(k)
+        mine.setdefault(b, []).append(k)
+    for ks in mine.values():
+        for k in sorted(ks, key=lambda k: -counts[k])[:per_scan]:
+            keep[k] = True
+    return keep
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -399,8 +419,16 @@ def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Seq
                      if len(cr.q) >= max(cfg.min_corr, cfg.min_fraction * len(lv.sample[cr.b]))]
             if not corrs:
                 break
-            if it == 0:  # the level's pairs: those that overlap at its first association
-                pairs = sorted({(min(cr.a, cr.b), max(cr.a, cr.b)) for cr in corrs})
+            if it == 0:  # the level's pairs: those that overlap at its first association, the strongest
+                count: dict[tuple[int, int], int] = {}
+                for cr in corrs:
+                    key = (min(cr.a, cr.b), max(cr.a, cr.b))
+                    count[key] = count.get(key, 0) + len(cr.q)
+                pairs = sorted(count)
+                pairs = [p for p, k in zip(pairs, _strongest(pairs, [count[p] for p in pairs], cfg.max_partners),
+                                           strict=True) if k]
+                kept = set(pairs)
+                corrs = [cr for cr in corrs if (min(cr.a, cr.b), max(cr.a, cr.b)) in kept]
             seen = np.zeros(n, dtype=bool)
             for cr in corrs:
                 seen[cr.a] = seen[cr.b] = True
@@ -449,7 +477,9 @@ def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Seq
             both = got[2 * k: 2 * k + 2]
             if sum(len(cr.q) for cr in both) >= 2 * cfg.min_corr:
                 out[(a, b)] = both
-        return out
+        keys = list(out)
+        keep = _strongest(keys, [sum(len(cr.q) for cr in out[p]) for p in keys], cfg.max_partners)
+        return {p: out[p] for p, k in zip(keys, keep, strict=True) if k}
 
     before, after = final_corrs(P0), final_corrs(P)
     notes = []

@@ -19,8 +19,9 @@ import numpy as np
 
 __all__ = ["JobCache", "CACHE_VERSION", "digest"]
 
-CACHE_VERSION = 3  # 2: a scan is keyed by the SHA-1 of its points (mdgd_pyg.io.sources.content_digest); 3: the
-# pairwise ICP matches at most ICP_MAX_POINTS source points
+CACHE_VERSION = 4  # 2: a scan is keyed by the SHA-1 of its points (mdgd_pyg.io.sources.content_digest); 3: the
+# pairwise ICP matches at most ICP_MAX_POINTS source points; 4: features keep their viewpoint and registrations
+# their free-space violation
 
 
 def digest(*parts: Any) -> str:

@@ -42,6 +42,7 @@ class ScanFeatures:
         voxel_size: the voxel size the features were computed at (also sets the pairwise thresholds).
         points: ``(P, 3)`` float32 down-sampled cloud (for ICP / plane steps), or ``None`` for user features.
         normals: ``(P, 3)`` float32 unit normals of ``points``, or ``None``.
+        viewpoint: ``(3,)`` the sensor position the normals were oriented toward (scan frame), or ``None``.
     """
 
     keypoints: np.ndarray
@@ -49,6 +50,7 @@ class ScanFeatures:
     voxel_size: float
     points: np.ndarray | None = None
     normals: np.ndarray | None = None
+    viewpoint: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.keypoints)
@@ -215,6 +217,7 @@ def compute_features(
         voxel_size=v,
         points=down,
         normals=np.asarray(pcd.normals, dtype=np.float32),
+        viewpoint=None if viewpoint is None else np.asarray(viewpoint, dtype=np.float64).reshape(3),
     )
 
 

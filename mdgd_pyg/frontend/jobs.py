@@ -90,6 +90,8 @@ class PairRegistration:
 
     ``ok``: RANSAC found a pose (with >= 3 inliers; the pipeline's own minimum is applied by the caller).
     ``residual``: median NN distance after ``T`` (the Pruned rule), ``None`` when not asked for or not ok.
+    ``free_space``: :func:`~mdgd_pyg.frontend.visibility.free_space_violation` at ``T``, ``None`` when not ok or
+    a scan has no viewpoint or no down-sampled points.
     """
 
     T: np.ndarray
@@ -99,6 +101,7 @@ class PairRegistration:
     ok: bool
     reason: str = ""
     residual: float | None = None
+    free_space: float | None = None
 
 
 def register_job(feat_a: ScanFeatures, feat_b: ScanFeatures, matches: Matches, voxel_size: float, seed: int,
@@ -110,6 +113,7 @@ def register_job(feat_a: ScanFeatures, feat_b: ScanFeatures, matches: Matches, v
     down-sampled points).
     """
     from mdgd_pyg.frontend.pairwise import median_nn_distance, register_pair
+    from mdgd_pyg.frontend.visibility import free_space_violation
 
     use_icp = icp and feat_a.points is not None and feat_b.points is not None
     with limit_threads(threads):
@@ -122,8 +126,13 @@ def register_job(feat_a: ScanFeatures, feat_b: ScanFeatures, matches: Matches, v
             if feat_a.points is None or feat_b.points is None:
                 raise MdgdError("graph='pruned' needs down-sampled points; user features (.npz) have none")
             residual = median_nn_distance(feat_b.points, feat_a.points, T, max_dist=residual_range)
+        free = None
+        if res.ok and all(f.points is not None and getattr(f, "viewpoint", None) is not None
+                          for f in (feat_a, feat_b)):
+            free = free_space_violation(feat_a.points, feat_a.viewpoint, feat_b.points, feat_b.viewpoint, T,
+                                        voxel_size)
     return PairRegistration(T, float(res.icr), float(res.ipr), int(res.n_inliers), bool(res.ok), res.reason,
-                            residual)
+                            residual, free)
 
 
 def icp_job(feat_a: ScanFeatures, feat_b: ScanFeatures, T_ab: np.ndarray, max_distance: float,

@@ -122,7 +122,7 @@ def _records(pairs, stats, score, chosen, registered, transforms) -> list[PairRe
             flag = registered.flags[p]
             ok = flag in ("", "pruned")
             rec = replace(rec, T_ij=transforms.get(p, r.T), icr=r.icr, ipr=r.ipr, n_inliers=r.n_inliers, ok=ok,
-                          residual=r.residual if ok else None, flag=flag)
+                          residual=r.residual if ok else None, flag=flag, free_space=getattr(r, "free_space", None))
         out.append(rec)
     return out
 
@@ -211,6 +211,10 @@ def register_scans(
             raise ValueError(f"viewpoints must be 'origin', None or one position per scan, got {viewpoints!r}")
         viewpoints = [np.zeros(3)] * len(scans)
     _check(scans, config, names=names, features=features, viewpoints=viewpoints, ground_truth=ground_truth)
+    if config.free_space > 0 and (viewpoints is None or features is not None):
+        raise ValueError("free_space needs each scan's sensor position: leave viewpoints='origin' (scans in sensor "
+                         "coordinates) or give one per scan, and let the pipeline compute the features; or set "
+                         "free_space=0")
     ground_truth = _ground_truth(ground_truth)
     times, t_all = _StageTimes(), time.perf_counter()
     with times("read"):  # each input read, checked and measured (voxel size, spacing), then only its path kept

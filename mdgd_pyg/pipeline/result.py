@@ -17,8 +17,10 @@ class PairRecord:
 
     ``T_ij`` (4x4, maps scan j into scan i) and the registration fields are ``None`` for pairs that were not
     registered. ``flag`` is ``""`` for a pair used in the pose graph, otherwise why it was not
-    (``"not chosen"``, ``"registration failed"``, ``"too few inliers"``, ``"pruned"``). ``bridge``: registered
-    to join groups the top-k pairs left apart. ``residual``: median NN distance (``graph="pruned"`` only).
+    (``"not chosen"``, ``"registration failed"``, ``"too few inliers"``, ``"free-space conflict"``, ``"pruned"``).
+    ``bridge``: registered to join groups the top-k pairs left apart. ``residual``: median NN distance
+    (``graph="pruned"`` only). ``free_space``: the fraction of one scan's points that ``T_ij`` puts in the other's
+    observed free space (:func:`~mdgd_pyg.frontend.visibility.free_space_violation`; ``None`` without viewpoints).
     """
 
     i: int
@@ -35,13 +37,14 @@ class PairRecord:
     residual: float | None = None
     bridge: bool = False
     flag: str = "not chosen"
+    free_space: float | None = None
 
     def as_dict(self, names: Sequence[str] | None = None) -> dict[str, Any]:
         d = {
             "i": self.i, "j": self.j, "n_matches": self.n_matches, "consistency": self.consistency,
             "overlap": self.overlap, "chosen": self.chosen, "icr": self.icr, "ipr": self.ipr,
             "n_inliers": self.n_inliers, "ok": self.ok, "residual": self.residual, "bridge": self.bridge,
-            "flag": self.flag,
+            "flag": self.flag, "free_space": self.free_space,
             "T_ij": None if self.T_ij is None else np.asarray(self.T_ij).tolist(),
         }  # fmt: skip
         if names is not None:

@@ -86,11 +86,15 @@ def choose_pairs(score: np.ndarray, candidates: Sequence[Pair], config: Pipeline
 
 def pair_flag(reg: PairRegistration, config: PipelineConfig, voxel_size: float) -> str:
     """``""`` when a registration may enter the pose graph, else why not: ``"registration failed"``, ``"too few
-    inliers"`` (RANSAC reports success from 3; the pipeline asks ``config.min_inliers``) or ``"pruned"``."""
+    inliers"`` (RANSAC reports success from 3; the pipeline asks ``config.min_inliers``), ``"free-space conflict"``
+    (``config.free_space``) or ``"pruned"``."""
     if not reg.ok:
         return "registration failed"
     if reg.n_inliers < config.min_inliers:
         return "too few inliers"
+    free = getattr(reg, "free_space", None)
+    if config.free_space > 0 and free is not None and free > config.free_space:
+        return "free-space conflict"
     if config.graph == "pruned" and reg.residual >= config.prune_voxels * voxel_size:
         return "pruned"
     return ""

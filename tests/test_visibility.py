@@ -1,0 +1,78 @@
+"""Free-space consistency of registered pairs (mdgd_pyg.frontend.visibility, docs/method.md §17)."""
+
+import numpy as np
+import pytest
+
+from mdgd_pyg.frontend.visibility import free_space_violation
+
+
+@pytest.fixture(scope="module")
+def room():
+    from mdgd_pyg.synth import generate_scene
+    from mdgd_pyg.synth.overlap import voxel_downsample
+
+    scene = generate_scene("room", 1000, n_scans=6)
+    v = 0.05
+    return [voxel_downsample(np.asarray(s, np.float64), v) for s in scene.scans], scene.gt_poses, v
+
+
+def test_true_pose_agrees_and_a_pushed_scan_violates(room):
+    pts, gt, v = room
+    z = np.zeros(3)
+    true = [free_space_violation(pts[i], z, pts[i + 1], z, np.linalg.inv(gt[i]) @ gt[i + 1], v) for i in range(5)]
+    assert max(true) < 0.05, true
+    # Scan i+1 pushed 0.6 m toward scan i's camera: its walls stand in the space scan i saw through.
+    push = np.eye(4)
+    push[:3, 3] = [0.0, 0.0, -0.6]  # the cameras look along +z
+    wrong = [free_space_violation(pts[i], z, pts[i + 1], z, push @ np.linalg.inv(gt[i]) @ gt[i + 1], v)
+             for i in range(5)]
+    assert min(wrong) > 0.2, wrong
+
+
+def test_no_common_directions_gives_zero():
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(500, 3)) * 0.1 + [0, 0, 3]  # in front of a's sensor
+    b = rng.normal(size=(500, 3)) * 0.1 + [0, 0, 3]
+    T = np.eye(4)
+    T[:3, 3] = [0, 0, -6]  # b's points behind a's sensor, a's behind b's: no shared direction cell
+    assert free_space_violation(a, np.zeros(3), b, np.zeros(3), T, 0.05) == 0.0
+
+
+def test_pair_flag_applies_the_threshold_only_when_on():
+    from mdgd_pyg.config import PipelineConfig
+    from mdgd_pyg.frontend.jobs import PairRegistration
+    from mdgd_pyg.pipeline.stages import pair_flag
+
+    reg = PairRegistration(np.eye(4), 0.5, 0.1, 100, True, free_space=0.2)
+    assert pair_flag(reg, PipelineConfig(), 0.05) == ""
+    assert pair_flag(reg, PipelineConfig(free_space=0.05), 0.05) == "free-space conflict"
+    assert pair_flag(PairRegistration(np.eye(4), 0.5, 0.1, 100, True, free_space=0.01),
+                     PipelineConfig(free_space=0.05), 0.05) == ""
+    unmeasured = PairRegistration(np.eye(4), 0.5, 0.1, 100, True)
+    assert pair_flag(unmeasured, PipelineConfig(free_space=0.05), 0.05) == ""
+    with pytest.raises(ValueError, match="free_space"):
+        PipelineConfig(free_space=1.5)
+
+
+def test_features_keep_the_viewpoint_and_registrations_measure(room):
+    from mdgd_pyg.frontend.descriptors import compute_features
+    from mdgd_pyg.frontend.jobs import register_job
+    from mdgd_pyg.frontend.matching import mutual_nn
+
+    pts, gt, v = room
+    fa = compute_features(pts[0], v, 2000, viewpoint=np.zeros(3))
+    fb = compute_features(pts[1], v, 2000, viewpoint=np.zeros(3))
+    np.testing.assert_array_equal(fa.viewpoint, np.zeros(3))
+    reg = register_job(fa, fb, mutual_nn(fa.descriptors, fb.descriptors), v, seed=0)
+    assert reg.ok and reg.free_space is not None and 0.0 <= reg.free_space < 0.05
+    unoriented = compute_features(pts[1], v, 2000)
+    assert unoriented.viewpoint is None
+    assert register_job(fa, unoriented, mutual_nn(fa.descriptors, unoriented.descriptors), v, seed=0).free_space is None
+
+
+def test_register_scans_refuses_free_space_without_viewpoints():
+    from mdgd_pyg.pipeline import register_scans
+
+    scans = [np.random.default_rng(k).normal(size=(200, 3)) for k in range(3)]
+    with pytest.raises(ValueError, match="free_space needs"):
+        register_scans(scans, viewpoints=None, free_space=0.05, progress=False)
