@@ -5,7 +5,9 @@ The scene is a generated floor of separate rooms, each scanned along its own han
 fragments (``synth.generate_scene("room", seed, n_scans)``), so most pairs of a large set do not overlap, as in an
 RGB-D fragment set of a whole floor. The rooms share no surface, so each is registered in its own frame; accuracy
 counts the pairs of scans of the same room: within 2° and 0.1 m of the generated GT ("pairs ok"), and RR on the
-pairs with GT overlap >= 0.3.
+pairs with GT overlap >= 0.3. Also per row: how many groups the result has against how many rooms there are,
+and how many pose-graph pairs join two rooms (the rooms share no surface, so each such pair is wrong). The
+``free space`` configuration turns on ``free_space=0.05`` (docs/method.md §17).
 
 Every configuration runs in a fresh process (``--config`` runs one and prints a JSON line), so peak RSS is its own.
 Writes a Markdown table and a log-log PNG of time per stage against N, and fits the exponent of the total time.
@@ -35,7 +37,8 @@ CONFIGS = {  # name: (register_scans settings, executor spec)
     "candidates, ray": ({"candidates": 30}, "ray"),
     "candidates, local:2, free space": ({"candidates": 30, "free_space": 0.05}, "local:2"),
 }
-STAGES = ("read", "features", "candidates", "matching", "overlap", "pairwise", "init", "sync", "refine")
+STAGES = ("read", "features", "candidates", "matching", "overlap", "pairwise", "init", "sync", "refine", "fine",
+          "quality")
 
 
 def floor_scene(n: int, per_room: int):
@@ -82,7 +85,10 @@ def run_config(name: str, n: int, per_room: int, keypoints: int) -> dict:
     ok = np.nan_to_num(re, nan=1e9) <= 2.0
     ok &= np.nan_to_num(te, nan=1e9) <= 0.1
     sel = ov[i[same], j[same]] >= 0.3
+    used = [(p.i, p.j) for p in res.pairs if p.flag == ""]
     return {"config": name, "n": n, "wall": wall, "times": res.times, "pairs_matched": len(res.pairs),
+            "groups": len(np.unique(res.component[res.placed])), "rooms": len(np.unique(room)),
+            "cross_room_pairs": sum(room[a] != room[b] for a, b in used),
             "pairs_ok": float(ok.mean()), "rr": float(ok[sel].mean()) if sel.any() else float("nan"),
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
@@ -137,13 +143,16 @@ def write_results(rows: list[dict], args) -> None:
              f"--per-room {args.per_room} --keypoints {args.keypoints}`)", "",
              "Seconds per stage, wall time of register_scans (executor start included), matched pairs, accuracy "
              "over same-room pairs, peak RSS of the process.", "",
-             "| N | config | total s | " + " | ".join(STAGES) + " | matched pairs | pairs ok | RR | peak RSS MB |",
-             "|---|---|---|" + "---|" * len(STAGES) + "---|---|---|---|"]
+             "| N | config | total s | " + " | ".join(STAGES)
+             + " | matched pairs | groups / rooms | cross-room graph pairs | pairs ok | RR | peak RSS MB |",
+             "|---|---|---|" + "---|" * len(STAGES) + "---|---|---|---|---|---|"]
     for r in rows:
         t = r["times"]
         lines.append(f"| {r['n']} | {r['config']} | {r['wall']:.1f} | "
                      + " | ".join(f"{t.get(s, 0.0):.1f}" for s in STAGES)
-                     + f" | {r['pairs_matched']} | {r['pairs_ok']:.3f} | {r['rr']:.3f} | {r['peak_rss_mb']:.0f} |")
+                     + f" | {r['pairs_matched']} | {r.get('groups', '')} / {r.get('rooms', '')} | "
+                     f"{r.get('cross_room_pairs', '')} | {r['pairs_ok']:.3f} | {r['rr']:.3f} | "
+                     f"{r['peak_rss_mb']:.0f} |")
     lines += ["", "Fitted exponent of the total time, `t ~ N^a` (least squares in log-log, N >= 50):", ""]
     fig, ax = plt.subplots(figsize=(7, 5))
     for name in dict.fromkeys(r["config"] for r in rows):
