@@ -10,17 +10,18 @@ the aligned corners are real matches.
 The test, for scan ``b`` mapped into scan ``a`` by ``T_ab``: bin the directions from ``a``'s viewpoint on a grid of
 the unit sphere (cells of ``2 v / r_med`` radians, ``r_med`` the median range of ``a``'s points), keep the nearest
 range per occupied cell, and count ``b``'s points that fall in an occupied cell more than ``margin * v`` in front
-of it. The violation is that count over the points of ``b`` in occupied cells; :func:`free_space_violation` takes
-the larger of the two directions.
+of it. The violation is that count over the points of ``b`` in occupied cells (at most :data:`QUERY_POINTS` of
+``b``'s points are tested); :func:`free_space_violation` takes the larger of the two directions.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["FREE_SPACE_MIN_POINTS", "depth_cells", "free_space_violation"]
+__all__ = ["FREE_SPACE_MIN_POINTS", "QUERY_POINTS", "depth_cells", "free_space_violation"]
 
 FREE_SPACE_MIN_POINTS = 50  # fewer points of the other scan in occupied cells: too little to judge (violation 0)
+QUERY_POINTS = 4000  # the other scan's points tested, at most (an even stride through them)
 _OFFSET = 1 << 20  # cell coordinates are below 1 / cell = r_med / (2 v) in magnitude: a few hundred
 
 
@@ -40,10 +41,10 @@ def depth_cells(points: np.ndarray, viewpoint: np.ndarray, voxel_size: float) ->
         return np.zeros(0, np.int64), np.zeros(0), 1.0
     cell = 2.0 * voxel_size / max(float(np.median(r)), voxel_size)
     k = _cell_keys(x / r[:, None], cell)
-    order = np.lexsort((r, k))
-    k, r = k[order], r[order]
-    first = np.r_[True, k[1:] != k[:-1]]
-    return k[first], r[first], cell
+    order = np.argsort(k)
+    k = k[order]
+    first = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+    return k[first], np.minimum.reduceat(r[order], first), cell
 
 
 def _one_way(a: np.ndarray, vp_a: np.ndarray, b: np.ndarray, T_ab: np.ndarray, voxel_size: float,
@@ -51,7 +52,9 @@ def _one_way(a: np.ndarray, vp_a: np.ndarray, b: np.ndarray, T_ab: np.ndarray, v
     keys, rmin, cell = depth_cells(a, vp_a, voxel_size)
     if len(keys) == 0:
         return 0.0
-    x = np.asarray(b, dtype=np.float64) @ T_ab[:3, :3].T + T_ab[:3, 3] - np.asarray(vp_a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    b = b[::-(-len(b) // QUERY_POINTS)]  # every k-th point: at most QUERY_POINTS, the fraction within +-0.01
+    x = b @ T_ab[:3, :3].T + T_ab[:3, 3] - np.asarray(vp_a, dtype=np.float64)
     r = np.linalg.norm(x, axis=1)
     x, r = x[r > 1e-9], r[r > 1e-9]
     k = _cell_keys(x / r[:, None], cell)
