@@ -62,6 +62,10 @@ class PipelineConfig:
             :mod:`mdgd_pyg.frontend.retrieval`), so matching costs ``O(N m)``; ``"all"``: every pair; an int ``m``:
             ``m`` candidates per scan at any size. On a generated floor of 4 rooms (100 scans), ``m = 30`` placed
             every same-room pair within 2° / 0.1 m, as all pairs did (``benchmarks/results/scale.md``).
+        sequential: with candidate retrieval, each scan is also a candidate of the next ``sequential`` scans in the
+            input order (scan sets taken along a trajectory are numbered in order; 0: off). On a generated floor of
+            200 scans, 3 raised the candidates' recall of the pairs with GT overlap >= 0.3 from 0.79 to 0.86 for 3 %
+            more pairs; a pair whose global descriptors differ (GT overlap 0.68, bag-of-words rank 105) split a room.
         screen: keypoints per scan of the retrieval's matching screen, which ranks each scan's ``3 m``
             bag-of-words neighbours before its ``m`` candidates are kept (:mod:`mdgd_pyg.frontend.retrieval`); 0: the
             bag of words alone.
@@ -96,6 +100,7 @@ class PipelineConfig:
     prune_range_voxels: float = 8.0
     candidates: int | str = "auto"
     screen: int = 500
+    sequential: int = 3
     threads: int = 1
     feature_threads: int = 0
     progress: bool = True
@@ -115,6 +120,8 @@ class PipelineConfig:
             raise ValueError(f"candidates must be 'all', 'auto' or a positive int, got {self.candidates!r}")
         if not 0.0 <= self.free_space <= 1.0:
             raise ValueError(f"free_space must be a fraction in [0, 1] (0: off), got {self.free_space}")
+        if self.sequential < 0:
+            raise ValueError(f"sequential must be >= 0 scans (0: off), got {self.sequential}")
         if self.screen < 0:
             raise ValueError(f"screen must be >= 0 keypoints (0: no screen), got {self.screen}")
         if self.threads < 1 or self.feature_threads < 0:

@@ -46,7 +46,7 @@ def test_the_screen_ranks_the_shortlist_by_sub_sampled_matches(two_worlds):
 
 def test_a_run_on_candidates_matches_only_them_and_places_both_worlds(two_worlds):
     full = register_scans(two_worlds, PipelineConfig(candidates="all", k=2, **FAST))
-    cand = register_scans(two_worlds, PipelineConfig(candidates=2, k=2, **FAST))
+    cand = register_scans(two_worlds, PipelineConfig(candidates=2, k=2, sequential=0, **FAST))
     assert len(full.pairs) == 15 and {(p.i, p.j) for p in cand.pairs} == WITHIN
     assert cand.placed.all() and full.placed.all()
     for a, b in ((0, 1), (0, 2), (3, 4), (3, 5)):  # each world placed as by the all-pairs run
@@ -54,6 +54,18 @@ def test_a_run_on_candidates_matches_only_them_and_places_both_worlds(two_worlds
         Tb = np.linalg.inv(cand.poses[a]) @ cand.poses[b]
         assert np.abs(Ta - Tb).max() < 1e-3
     assert cand.times["matching"] < full.times["matching"]
+
+
+def test_sequential_adds_the_next_scans_in_the_input_order(two_worlds):
+    from mdgd_pyg.frontend.retrieval import sequence_pairs
+
+    assert sequence_pairs(4, 2) == [(0, 1), (1, 2), (2, 3), (0, 2), (1, 3)] and sequence_pairs(4, 0) == []
+    feats = [features_job(s, 0.05, 1000, i, np.zeros(3)) for i, s in enumerate(two_worlds)]
+    plain = set(candidate_pairs(feats, 1, screen=300, voxel_size=0.05))
+    seq = set(candidate_pairs(feats, 1, screen=300, voxel_size=0.05, sequential=1))
+    assert seq == plain | {(0, 1), (1, 2), (2, 3), (3, 4), (4, 5)}
+    with pytest.raises(ValueError, match="sequential"):
+        PipelineConfig(sequential=-1)
 
 
 def test_auto_matches_every_pair_of_small_sets():

@@ -36,7 +36,7 @@ import torch
 
 from mdgd_pyg.frontend.descriptors import ScanFeatures
 
-__all__ = ["bow_descriptors", "shortlist_pairs", "screen_job", "screen_scores", "candidate_pairs",
+__all__ = ["bow_descriptors", "shortlist_pairs", "screen_job", "screen_scores", "sequence_pairs", "candidate_pairs",
            "retrieval_recall"]
 
 
@@ -153,20 +153,27 @@ def screen_scores(features: Sequence[ScanFeatures], pairs: Sequence[tuple[int, i
     return 0.5 * (score + score.T)
 
 
+def sequence_pairs(n: int, sequential: int) -> list[tuple[int, int]]:
+    """``(i, i + d)`` for ``d = 1 .. sequential``: each scan with the next ones in the input order."""
+    return [(i, i + d) for d in range(1, max(sequential, 0) + 1) for i in range(n - d)]
+
+
 def candidate_pairs(features: Sequence[ScanFeatures], m: int, words: int = 64, seed: int = 0,
                     screen: int = 0, shortlist: int | None = None, voxel_size: float | None = None,
-                    executor: Any = None) -> list[tuple[int, int]]:
+                    executor: Any = None, sequential: int = 0) -> list[tuple[int, int]]:
     """Sorted unordered pairs ``(i, j)``, ``i < j``: each scan with its ``m`` best partners (all pairs when
-    ``m >= N - 1``).
+    ``m >= N - 1``), and with the next ``sequential`` scans in the input order.
 
     ``screen = 0``: the ``m`` most similar scans by :func:`bow_descriptors`. ``screen > 0``: the ``m`` best by
     :func:`screen_scores` on ``screen`` keypoints per scan, among each scan's ``shortlist`` (default ``3 m``) most
-    similar by the bag of words (needs ``voxel_size``, the consistency tolerance's unit)."""
+    similar by the bag of words (needs ``voxel_size``, the consistency tolerance's unit). ``sequential``: scans
+    taken along a trajectory (RGB-D fragments, SLAM submaps, a scanning campaign) are numbered in order, and
+    neighbours in that order overlap whatever their global descriptors say (:func:`sequence_pairs`)."""
     n = len(features)
     if m >= n - 1:
         return _all_pairs(n)
     if screen <= 0:
-        return shortlist_pairs(features, m, words, seed)
+        return sorted(set(shortlist_pairs(features, m, words, seed)) | set(sequence_pairs(n, sequential)))
     if voxel_size is None:
         raise ValueError("candidate_pairs: the screen needs the voxel size")
     wide = shortlist_pairs(features, max(m, shortlist if shortlist is not None else 3 * m), words, seed)
@@ -174,7 +181,7 @@ def candidate_pairs(features: Sequence[ScanFeatures], m: int, words: int = 64, s
     allowed = np.zeros((n, n), dtype=bool)
     for i, j in wide:
         allowed[i, j] = allowed[j, i] = True
-    return _top_m(np.where(allowed, score, -1.0), m)
+    return sorted(set(_top_m(np.where(allowed, score, -1.0), m)) | set(sequence_pairs(n, sequential)))
 
 
 def retrieval_recall(candidates: Sequence[tuple[int, int]], reference: Sequence[tuple[int, int]]) -> float:

@@ -46,14 +46,15 @@ def candidate_pairs(features: Sequence[ScanFeatures], config: PipelineConfig, vo
                     executor: Any = None) -> list[Pair]:
     """The pairs to match, sorted: all of them, or each scan's ``m`` best partners by a global descriptor and the
     matching screen (:meth:`~mdgd_pyg.config.PipelineConfig.candidates_per_scan`, ``config.screen``,
-    :mod:`mdgd_pyg.frontend.retrieval`)."""
+    :mod:`mdgd_pyg.frontend.retrieval`) and its next ``config.sequential`` scans in the input order."""
     n = len(features)
     m = config.candidates_per_scan(n)
     if m is None:
         return [(i, j) for i in range(n) for j in range(i + 1, n)]
     from mdgd_pyg.frontend.retrieval import candidate_pairs as retrieve
 
-    return retrieve(features, m, seed=config.seed, screen=config.screen, voxel_size=voxel_size, executor=executor)
+    return retrieve(features, m, seed=config.seed, screen=config.screen, voxel_size=voxel_size, executor=executor,
+                    sequential=config.sequential)
 
 
 def overlap_scores(stats: PairStatistics, features: Sequence[ScanFeatures],
