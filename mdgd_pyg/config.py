@@ -44,7 +44,7 @@ class PipelineConfig:
             other scan's sensor saw through (:mod:`mdgd_pyg.frontend.visibility`, docs/method.md §17) is left out
             of the pose graph ("free-space conflict"); 0 (default): measured and reported, never used. It needs
             scans in sensor coordinates (``viewpoints``): on RGB-D fragments it rejected look-alike rooms joined
-            at a corner (0.05 kept 662 of 662 right pairs and rejected 125 of 132 cross-room ones on a generated
+            at a corner (0.05 kept 660 of 662 right pairs and rejected 125 of 132 cross-room ones on a generated
             floor), but where the frame's origin is not the sensor (the Stanford bunny) right pairs reach 0.40.
         bridge: sparse graph only: when the registered pairs leave the scans in several groups, also try the
             best-scoring pairs between groups (at most ``k_eff`` per group and round).
