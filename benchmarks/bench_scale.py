@@ -88,7 +88,7 @@ def run_config(name: str, n: int, per_room: int, keypoints: int) -> dict:
     used = [(p.i, p.j) for p in res.pairs if p.flag == ""]
     return {"config": name, "n": n, "wall": wall, "times": res.times, "pairs_matched": len(res.pairs),
             "groups": len(np.unique(res.component[res.placed])), "rooms": len(np.unique(room)),
-            "cross_room_pairs": sum(room[a] != room[b] for a, b in used),
+            "cross_room_pairs": int(sum(room[a] != room[b] for a, b in used)),
             "pairs_ok": float(ok.mean()), "rr": float(ok[sel].mean()) if sel.any() else float("nan"),
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
