@@ -42,7 +42,7 @@ class PipelineConfig:
         min_inliers: a registered pair enters the pose graph only with at least this many RANSAC inliers.
         free_space: a registered pair whose pose puts more than this fraction of one scan's points in the space the
             other scan's sensor saw through (:mod:`mdgd_pyg.frontend.visibility`, docs/method.md §17) is left out
-            of the pose graph ("free-space conflict"); 0 (default): measured and reported, never used. It needs
+            of the pose graph ("free-space conflict"); 0 (default): off, and not measured (10-20 ms a pair). It needs
             scans in sensor coordinates (``viewpoints``): on RGB-D fragments it rejected look-alike rooms joined
             at a corner (0.05 kept 660 of 662 right pairs and rejected 125 of 132 cross-room ones on a generated
             floor), but where the frame's origin is not the sensor (the Stanford bunny) right pairs reach 0.40.

@@ -76,3 +76,18 @@ def test_register_scans_refuses_free_space_without_viewpoints():
     scans = [np.random.default_rng(k).normal(size=(200, 3)) for k in range(3)]
     with pytest.raises(ValueError, match="free_space needs"):
         register_scans(scans, viewpoints=None, free_space=0.05, progress=False)
+
+
+def test_the_stage_measures_only_when_the_test_is_on(room):
+    from mdgd_pyg.config import PipelineConfig
+    from mdgd_pyg.frontend.descriptors import compute_features
+    from mdgd_pyg.frontend.matching import mutual_nn
+    from mdgd_pyg.frontend.stages import register_scene_pairs
+
+    pts, _, v = room
+    feats = [compute_features(pts[k], v, 2000, viewpoint=np.zeros(3)) for k in (0, 1)]
+    matches = {(0, 1): mutual_nn(feats[0].descriptors, feats[1].descriptors)}
+    off = register_scene_pairs(feats, matches, [(0, 1)], v, PipelineConfig(progress=False))
+    on = register_scene_pairs(feats, matches, [(0, 1)], v, PipelineConfig(progress=False, free_space=0.05))
+    assert off[(0, 1)].free_space is None and on[(0, 1)].free_space is not None
+    np.testing.assert_array_equal(off[(0, 1)].T, on[(0, 1)].T)

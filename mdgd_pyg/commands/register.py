@@ -85,7 +85,7 @@ def add_common_options(p: argparse.ArgumentParser) -> None:
                    help="leave out a registered pair that puts more than this fraction of one scan's points in "
                         "space the other scan's sensor saw as empty (look-alike places joined wrongly), e.g. 0.05 "
                         "for RGB-D fragments or laser scans in sensor coordinates; needs --orient-normals' "
-                        "viewpoints at the scans' origins (default 0: measured, reported, not used)")
+                        "viewpoints at the scans' origins (default 0: off)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--no-figure", action="store_true", help="do not draw overview.png")
     p.add_argument("--no-html", action="store_true", help="do not write report.html (the interactive page)")

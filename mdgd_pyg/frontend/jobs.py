@@ -90,8 +90,8 @@ class PairRegistration:
 
     ``ok``: RANSAC found a pose (with >= 3 inliers; the pipeline's own minimum is applied by the caller).
     ``residual``: median NN distance after ``T`` (the Pruned rule), ``None`` when not asked for or not ok.
-    ``free_space``: :func:`~mdgd_pyg.frontend.visibility.free_space_violation` at ``T``, ``None`` when not ok or
-    a scan has no viewpoint or no down-sampled points.
+    ``free_space``: :func:`~mdgd_pyg.frontend.visibility.free_space_violation` at ``T``, ``None`` when not asked
+    for, not ok, or a scan has no viewpoint or no down-sampled points.
     """
 
     T: np.ndarray
@@ -106,11 +106,13 @@ class PairRegistration:
 
 def register_job(feat_a: ScanFeatures, feat_b: ScanFeatures, matches: Matches, voxel_size: float, seed: int,
                  icp: bool = True, ransac_iterations: int = 50000, ransac_confidence: float = 0.999,
-                 residual_range: float | None = None, threads: int = 1) -> PairRegistration:
+                 residual_range: float | None = None, threads: int = 1,
+                 free_space: bool = True) -> PairRegistration:
     """RANSAC + Procrustes (+ point-to-plane ICP when both scans have down-sampled points) of scan b onto scan a.
 
     ``residual_range``: also measure the median NN residual over distances below it (Pruned graphs; needs the
-    down-sampled points).
+    down-sampled points). ``free_space``: also measure the free-space violation (when both scans have a viewpoint
+    and down-sampled points; about 10-20 ms a pair).
     """
     from mdgd_pyg.frontend.pairwise import median_nn_distance, register_pair
     from mdgd_pyg.frontend.visibility import free_space_violation
@@ -127,7 +129,7 @@ def register_job(feat_a: ScanFeatures, feat_b: ScanFeatures, matches: Matches, v
                 raise MdgdError("graph='pruned' needs down-sampled points; user features (.npz) have none")
             residual = median_nn_distance(feat_b.points, feat_a.points, T, max_dist=residual_range)
         free = None
-        if res.ok and all(f.points is not None and getattr(f, "viewpoint", None) is not None
+        if free_space and res.ok and all(f.points is not None and getattr(f, "viewpoint", None) is not None
                           for f in (feat_a, feat_b)):
             free = free_space_violation(feat_a.points, feat_a.viewpoint, feat_b.points, feat_b.viewpoint, T,
                                         voxel_size)

@@ -238,7 +238,8 @@ def register_scene_pairs(features: Sequence[ScanFeatures], matches: dict[Pair, M
     residual_range = config.prune_range_voxels * voxel_size if config.graph == "pruned" else None
     settings = (voxel_size, config.seed, config.icp, config.ransac_iterations, config.ransac_confidence,
                 residual_range)
-    items = [(features[i], features[j], matches[(i, j)], *settings, config.threads) for i, j in pairs]
-    done = cached_map_jobs(register_job, items, _pair_keys("register", keys, pairs, *settings), "register", cache,
-                           executor, config.progress, desc)
+    free = config.free_space > 0  # measured only when it is used (10-20 ms a pair)
+    items = [(features[i], features[j], matches[(i, j)], *settings, config.threads, free) for i, j in pairs]
+    done = cached_map_jobs(register_job, items, _pair_keys("register", keys, pairs, *settings, free), "register",
+                           cache, executor, config.progress, desc)
     return dict(zip(pairs, done, strict=True))

@@ -20,7 +20,8 @@ class PairRecord:
     (``"not chosen"``, ``"registration failed"``, ``"too few inliers"``, ``"free-space conflict"``, ``"pruned"``).
     ``bridge``: registered to join groups the top-k pairs left apart. ``residual``: median NN distance
     (``graph="pruned"`` only). ``free_space``: the fraction of one scan's points that ``T_ij`` puts in the other's
-    observed free space (:func:`~mdgd_pyg.frontend.visibility.free_space_violation`; ``None`` without viewpoints).
+    observed free space (:func:`~mdgd_pyg.frontend.visibility.free_space_violation`; ``None`` unless
+    ``free_space > 0`` and the scans have viewpoints).
     """
 
     i: int
