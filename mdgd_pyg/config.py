@@ -45,7 +45,7 @@ class PipelineConfig:
             of the pose graph ("free-space conflict"); 0 (default): off, and not measured (10-20 ms a pair). It needs
             scans in sensor coordinates (``viewpoints``): on RGB-D fragments it rejected look-alike rooms joined
             at a corner (0.05 kept 660 of 662 right pairs and rejected 125 of 132 cross-room ones on a generated
-            floor), but where the frame's origin is not the sensor (the Stanford bunny) right pairs reach 0.40.
+            floor), but where the frame's origin is not the sensor (the Stanford bunny) right pairs reach 0.39.
         bridge: sparse graph only: when the registered pairs leave the scans in several groups, also try the
             best-scoring pairs between groups (at most ``k_eff`` per group and round).
         fine: the last stage, from the synchronised poses: ``"joint"`` (default; every overlapping pair, not only
