@@ -129,7 +129,7 @@ def register_job(feat_a: ScanFeatures, feat_b: ScanFeatures, matches: Matches, v
                 raise MdgdError("graph='pruned' needs down-sampled points; user features (.npz) have none")
             residual = median_nn_distance(feat_b.points, feat_a.points, T, max_dist=residual_range)
         free = None
-        if free_space and res.ok and all(f.points is not None and getattr(f, "viewpoint", None) is not None
+        if free_space and res.ok and all(f.points is not None and f.viewpoint is not None
                           for f in (feat_a, feat_b)):
             free = free_space_violation(feat_a.points, feat_a.viewpoint, feat_b.points, feat_b.viewpoint, T,
                                         voxel_size)

@@ -30,13 +30,17 @@ def _cell_keys(u: np.ndarray, cell: float) -> np.ndarray:
     return (q[:, 0] << 42) | (q[:, 1] << 21) | q[:, 2]
 
 
+def _rays(points: np.ndarray, viewpoint: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``points (K, 3)`` as offsets from ``viewpoint`` and their ranges, those at the viewpoint itself dropped."""
+    x = np.asarray(points, dtype=np.float64) - np.asarray(viewpoint, dtype=np.float64)
+    r = np.linalg.norm(x, axis=1)
+    return x[r > 1e-9], r[r > 1e-9]
+
+
 def depth_cells(points: np.ndarray, viewpoint: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np.ndarray, float]:
     """The nearest range per direction cell of ``points (K, 3)`` seen from ``viewpoint (3,)``: sorted cell keys
     ``(C,)``, their ranges ``(C,)`` and the cell size (radians)."""
-    x = np.asarray(points, dtype=np.float64) - np.asarray(viewpoint, dtype=np.float64)
-    r = np.linalg.norm(x, axis=1)
-    keep = r > 1e-9
-    x, r = x[keep], r[keep]
+    x, r = _rays(points, viewpoint)
     if len(r) == 0:
         return np.zeros(0, np.int64), np.zeros(0), 1.0
     cell = 2.0 * voxel_size / max(float(np.median(r)), voxel_size)
@@ -54,9 +58,7 @@ def _one_way(a: np.ndarray, vp_a: np.ndarray, b: np.ndarray, T_ab: np.ndarray, v
         return 0.0
     b = np.asarray(b, dtype=np.float64)
     b = b[::-(-len(b) // QUERY_POINTS)]  # every k-th point: at most QUERY_POINTS, the fraction within +-0.01
-    x = b @ T_ab[:3, :3].T + T_ab[:3, 3] - np.asarray(vp_a, dtype=np.float64)
-    r = np.linalg.norm(x, axis=1)
-    x, r = x[r > 1e-9], r[r > 1e-9]
+    x, r = _rays(b @ T_ab[:3, :3].T + T_ab[:3, 3], vp_a)
     k = _cell_keys(x / r[:, None], cell)
     pos = np.minimum(np.searchsorted(keys, k), len(keys) - 1)
     hit = keys[pos] == k

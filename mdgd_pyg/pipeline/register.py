@@ -122,7 +122,7 @@ def _records(pairs, stats, score, chosen, registered, transforms) -> list[PairRe
             flag = registered.flags[p]
             ok = flag in ("", "pruned")
             rec = replace(rec, T_ij=transforms.get(p, r.T), icr=r.icr, ipr=r.ipr, n_inliers=r.n_inliers, ok=ok,
-                          residual=r.residual if ok else None, flag=flag, free_space=getattr(r, "free_space", None))
+                          residual=r.residual if ok else None, flag=flag, free_space=r.free_space)
         out.append(rec)
     return out
 

@@ -93,8 +93,7 @@ def pair_flag(reg: PairRegistration, config: PipelineConfig, voxel_size: float) 
         return "registration failed"
     if reg.n_inliers < config.min_inliers:
         return "too few inliers"
-    free = getattr(reg, "free_space", None)
-    if config.free_space > 0 and free is not None and free > config.free_space:
+    if config.free_space > 0 and reg.free_space is not None and reg.free_space > config.free_space:
         return "free-space conflict"
     if config.graph == "pruned" and reg.residual >= config.prune_voxels * voxel_size:
         return "pruned"
