@@ -72,6 +72,26 @@ def test_compute_features_shapes_norms_and_seed():
     assert not np.array_equal(f.keypoints, other.keypoints)
 
 
+def test_keypoint_fpfh_equals_the_whole_cloud_fpfh_and_skips_isolated_points():
+    import open3d as o3d
+
+    rng = np.random.default_rng(2)
+    pts = np.concatenate((_box_surface(20000, 1.0), rng.uniform(10, 60, (40, 3))))  # 40 isolated far points
+    f = compute_features(pts, voxel_size=0.04, max_keypoints=300, seed=1)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(0.04)
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.08, max_nn=30))
+    full = np.asarray(o3d.pipelines.registration.compute_fpfh_feature(
+        pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=0.2, max_nn=100)).data).T
+    down = np.asarray(pcd.points, dtype=np.float32)
+    row = {tuple(p): k for k, p in enumerate(down)}
+    idx = np.array([row[tuple(p)] for p in f.keypoints])
+    ref = full[idx] / np.linalg.norm(full[idx], axis=1, keepdims=True)
+    np.testing.assert_allclose(f.descriptors, ref, atol=1e-6)
+    assert (f.keypoints < 5).all()  # no isolated point is a keypoint (its FPFH would be zero)
+    everything = compute_features(pts, voxel_size=0.04, max_keypoints=10**6)
+    assert len(everything) == int((np.linalg.norm(full, axis=1) > 0).sum())
+
+
 def test_compute_features_keeps_all_points_below_the_cap_and_drops_nans():
     pts = _box_surface(5000, 1.0)
     pts[:10] = np.nan

@@ -117,6 +117,31 @@ def test_bunny_pair_registers_within_a_few_degrees():
     assert r.ok and ang < 3 and te < 0.005, (ang, te)
 
 
+def test_icp_runs_only_above_the_inlier_gate():
+    from mdgd_pyg.frontend.descriptors import compute_features
+    from mdgd_pyg.frontend.matching import mutual_nn
+
+    def box(seed):  # points on a unit box's surface; two draws are two scans of it
+        rng = np.random.default_rng(seed)
+        p = rng.uniform(0, 1, (20000, 3))
+        p[np.arange(len(p)), rng.integers(0, 3, len(p))] = rng.integers(0, 2, len(p))
+        return p
+
+    t = np.array([0.02, -0.01, 0.015])
+    fa, fb = compute_features(box(0), 0.05, 400), compute_features(box(1) - t, 0.05, 400)
+    m = mutual_nn(fa.descriptors, fb.descriptors)
+    plain = register_pair(fa.keypoints, fb.keypoints, m, 0.05)
+    icp = register_pair(fa.keypoints, fb.keypoints, m, 0.05, icp=True, scan_a=fa, scan_b=fb)
+    gated = register_pair(fa.keypoints, fb.keypoints, m, 0.05, icp=True, scan_a=fa, scan_b=fb,
+                          icp_min_inliers=plain.n_inliers + 1)
+    np.testing.assert_array_equal(gated.T, plain.T)  # below the gate: no ICP
+    assert np.abs(icp.T - plain.T).max() > 1e-4
+    assert np.linalg.norm(icp.T[:3, 3] - t) < np.linalg.norm(plain.T[:3, 3] - t)
+    open_gate = register_pair(fa.keypoints, fb.keypoints, m, 0.05, icp=True, scan_a=fa, scan_b=fb,
+                              icp_min_inliers=plain.n_inliers)
+    np.testing.assert_allclose(open_gate.T, icp.T, atol=1e-6)  # Open3D sums in a thread-dependent order
+
+
 def test_clique_hypothesis_rescues_a_short_ransac():
     from mdgd_pyg.frontend.matching import geometric_consistency
 

@@ -107,12 +107,13 @@ class PairRegistration:
 def register_job(feat_a: ScanFeatures, feat_b: ScanFeatures, matches: Matches, voxel_size: float, seed: int,
                  icp: bool = True, ransac_iterations: int = 50000, ransac_confidence: float = 0.999,
                  residual_range: float | None = None, threads: int = 1,
-                 free_space: bool = True) -> PairRegistration:
+                 free_space: bool = True, icp_min_inliers: int = 0) -> PairRegistration:
     """RANSAC + Procrustes (+ point-to-plane ICP when both scans have down-sampled points) of scan b onto scan a.
 
     ``residual_range``: also measure the median NN residual over distances below it (Pruned graphs; needs the
     down-sampled points). ``free_space``: also measure the free-space violation (when both scans have a viewpoint
-    and down-sampled points; about 10-20 ms a pair).
+    and down-sampled points; about 10-20 ms a pair). ``icp_min_inliers``: no ICP for a RANSAC pose with fewer
+    inliers (:data:`~mdgd_pyg.frontend.pairwise.ICP_GATE`).
     """
     from mdgd_pyg.frontend.pairwise import median_nn_distance, register_pair
     from mdgd_pyg.frontend.visibility import free_space_violation
@@ -121,7 +122,8 @@ def register_job(feat_a: ScanFeatures, feat_b: ScanFeatures, matches: Matches, v
     with limit_threads(threads):
         res = register_pair(feat_a.keypoints, feat_b.keypoints, matches, voxel_size, seed=seed, icp=use_icp,
                             max_iterations=ransac_iterations, confidence=ransac_confidence,
-                            scan_a=feat_a if use_icp else None, scan_b=feat_b if use_icp else None)
+                            icp_min_inliers=icp_min_inliers, scan_a=feat_a if use_icp else None,
+                            scan_b=feat_b if use_icp else None)
         T = np.asarray(res.T, dtype=np.float64)
         residual = None
         if residual_range is not None and res.ok:

@@ -34,7 +34,11 @@ refined ``T``, correspondence distance ``tau``; ICR/IPR are then measured at the
 ``ICP_MAX_POINTS`` of scan b's points (a seeded random subset) are matched into all of scan a's: the source's
 queries are the ICP's cost (on generated room fragments of 11-17 k points at 5 cm, 100 ms a pair with all of them,
 37 ms with 4000, the median pair error unchanged; ``benchmarks/results/scale.md``), and the joint fine stage
-refines the poses on the full clouds afterwards.
+refines the poses on the full clouds afterwards. With ``icp_min_inliers``, a pair whose RANSAC + Procrustes pose
+has fewer inliers is not refined: such poses are nearly always wrong (two scans that do not overlap), and ICP on
+them runs to its iteration cap. On a generated 50-scan floor, ICP took 235 ms a pair on those and 82 ms on pairs
+with GT overlap above 0.3; of 221 registered pairs with fewer than 8 RANSAC inliers one reached the pipeline's 10
+after ICP (``ICP_GATE``: the pipeline asks for 0.8 of its ``min_inliers``).
 """
 
 from __future__ import annotations
@@ -50,9 +54,12 @@ from mdgd_pyg.frontend.descriptors import ScanFeatures
 from mdgd_pyg.frontend.matching import Matches
 from mdgd_pyg.geometry import quaternion_to_matrix, se3_apply, weighted_procrustes
 
-__all__ = ["ICP_MAX_POINTS", "PairResult", "register_pair", "kabsch_batched", "median_nn_distance"]
+__all__ = ["ICP_MAX_POINTS", "ICP_GATE", "PairResult", "register_pair", "kabsch_batched", "median_nn_distance"]
 
 ICP_MAX_POINTS = 5000  # source points of the pairwise ICP (see the module docstring)
+#: the pipeline runs the pairwise ICP only on a RANSAC pose with at least this share of its ``min_inliers``
+#: (see the module docstring)
+ICP_GATE = 0.8
 
 
 @dataclass
@@ -227,6 +234,7 @@ def register_pair(
     clique: np.ndarray | None = None,
     icp: bool = False,
     icp_max_points: int | None = None,
+    icp_min_inliers: int = 0,
     scan_a: ScanFeatures | None = None,
     scan_b: ScanFeatures | None = None,
 ) -> PairResult:
@@ -244,6 +252,7 @@ def register_pair(
         icp: refine with point-to-plane ICP on ``scan_a.points/normals`` and ``scan_b.points`` (both needed).
         icp_max_points: at most this many of ``scan_b.points`` in the ICP (seeded by ``seed``; default
             ``ICP_MAX_POINTS``, ``0``: all of them).
+        icp_min_inliers: no ICP when the refined RANSAC pose has fewer inliers than this.
 
     Returns:
         :class:`PairResult`; ``ok = False`` (``T = I``, ``icr = 0``, ``ipr = 1``) with < 3 matches or when no
@@ -275,7 +284,7 @@ def register_pair(
         inl = _residuals(T, src, dst) < r
         if inl.sum() >= 3:
             T = weighted_procrustes(src[inl], dst[inl])
-    if icp:
+    if icp and int((_residuals(T, src, dst) < tau).sum()) >= icp_min_inliers:
         if scan_a is None or scan_b is None or scan_a.points is None or scan_b.points is None:
             raise ValueError("icp=True needs scan_a and scan_b with down-sampled points and normals")
         cap = ICP_MAX_POINTS if icp_max_points is None else icp_max_points

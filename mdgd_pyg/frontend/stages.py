@@ -9,6 +9,7 @@ any ``executor`` with a ``concurrent.futures``-style ``map(fn, *iterables)``.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field, fields
 from functools import partial
@@ -238,8 +239,12 @@ def register_scene_pairs(features: Sequence[ScanFeatures], matches: dict[Pair, M
     residual_range = config.prune_range_voxels * voxel_size if config.graph == "pruned" else None
     settings = (voxel_size, config.seed, config.icp, config.ransac_iterations, config.ransac_confidence,
                 residual_range)
+    from mdgd_pyg.frontend import pairwise
+
     free = config.free_space > 0  # measured only when it is used (10-20 ms a pair)
-    items = [(features[i], features[j], matches[(i, j)], *settings, config.threads, free) for i, j in pairs]
-    done = cached_map_jobs(register_job, items, _pair_keys("register", keys, pairs, *settings, free), "register",
-                           cache, executor, config.progress, desc)
+    # no ICP on a RANSAC pose that cannot reach the graph (pairwise.ICP_GATE)
+    gate = math.ceil(pairwise.ICP_GATE * config.min_inliers) if config.icp else 0
+    items = [(features[i], features[j], matches[(i, j)], *settings, config.threads, free, gate) for i, j in pairs]
+    done = cached_map_jobs(register_job, items, _pair_keys("register", keys, pairs, *settings, free, gate),
+                           "register", cache, executor, config.progress, desc)
     return dict(zip(pairs, done, strict=True))
