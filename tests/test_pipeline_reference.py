@@ -31,10 +31,11 @@ REFERENCE = json.loads((Path(__file__).resolve().parent / "data" / "pipeline_ref
 @pytest.mark.slow
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_poses_match_the_pre_redesign_pipeline(case, one_thread, one_open3d_thread, monkeypatch):
-    # Recorded before the pairwise ICP had a source-point cap and an inlier gate (later, measured changes:
-    # frontend/pairwise.py).
+    # Recorded before the pairwise ICP had a source-point cap, an inlier gate and a looser stopping rule (later,
+    # measured changes: frontend/pairwise.py).
     monkeypatch.setattr("mdgd_pyg.frontend.pairwise.ICP_MAX_POINTS", 0)
     monkeypatch.setattr("mdgd_pyg.frontend.pairwise.ICP_GATE", 0.0)
+    monkeypatch.setattr("mdgd_pyg.frontend.pairwise.ICP_RELATIVE", 1e-6)  # Open3D's default
     if case not in REFERENCE:
         pytest.skip(f"{case}: no recorded reference (its data was absent when recording)")
     ref = REFERENCE[case]

@@ -19,9 +19,9 @@ import numpy as np
 
 __all__ = ["JobCache", "CACHE_VERSION", "digest"]
 
-CACHE_VERSION = 4  # 2: a scan is keyed by the SHA-1 of its points (mdgd_pyg.io.sources.content_digest); 3: the
+CACHE_VERSION = 5  # 2: a scan is keyed by the SHA-1 of its points (mdgd_pyg.io.sources.content_digest); 3: the
 # pairwise ICP matches at most ICP_MAX_POINTS source points; 4: features keep their viewpoint and registrations
-# their free-space violation
+# their free-space violation; 5: the pairwise ICP stops at ICP_RELATIVE (its inlier gate is in the pair's key)
 
 
 def digest(*parts: Any) -> str:

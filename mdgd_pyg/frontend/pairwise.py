@@ -38,7 +38,10 @@ refines the poses on the full clouds afterwards. With ``icp_min_inliers``, a pai
 has fewer inliers is not refined: such poses are nearly always wrong (two scans that do not overlap), and ICP on
 them runs to its iteration cap. On a generated 50-scan floor, ICP took 235 ms a pair on those and 82 ms on pairs
 with GT overlap above 0.3; of 221 registered pairs with fewer than 8 RANSAC inliers one reached the pipeline's 10
-after ICP (``ICP_GATE``: the pipeline asks for 0.8 of its ``min_inliers``).
+after ICP (``ICP_GATE``: the pipeline asks for 0.8 of its ``min_inliers``). The ICP stops at 30 iterations or
+when fitness and RMSE change by less than ``ICP_RELATIVE`` = 1e-4 (Open3D's default is 1e-6): on the kitchen's
+14 and the bunny's 23 registered pairs the median errors against the GT were the same to 0.003° and 0.4 mm, for
+27 instead of 45 ms (kitchen) and 31 instead of 35 ms (bunny) a pair.
 """
 
 from __future__ import annotations
@@ -54,12 +57,15 @@ from mdgd_pyg.frontend.descriptors import ScanFeatures
 from mdgd_pyg.frontend.matching import Matches
 from mdgd_pyg.geometry import quaternion_to_matrix, se3_apply, weighted_procrustes
 
-__all__ = ["ICP_MAX_POINTS", "ICP_GATE", "PairResult", "register_pair", "kabsch_batched", "median_nn_distance"]
+__all__ = ["ICP_MAX_POINTS", "ICP_GATE", "ICP_RELATIVE", "PairResult", "register_pair", "kabsch_batched",
+           "median_nn_distance"]
 
 ICP_MAX_POINTS = 5000  # source points of the pairwise ICP (see the module docstring)
 #: the pipeline runs the pairwise ICP only on a RANSAC pose with at least this share of its ``min_inliers``
 #: (see the module docstring)
 ICP_GATE = 0.8
+#: the pairwise ICP stops when fitness and RMSE change by less than this fraction (see the module docstring)
+ICP_RELATIVE = 1e-4
 
 
 @dataclass
@@ -321,7 +327,8 @@ def _icp(scan_a: ScanFeatures, scan_b: ScanFeatures, T: np.ndarray, dist: float,
         src = src[np.sort(np.random.default_rng(seed).choice(len(src), max_points, replace=False))]
     source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(src, dtype=np.float64)))
     res = reg.registration_icp(source, target, dist, T, reg.TransformationEstimationPointToPlane(),
-                               reg.ICPConvergenceCriteria(max_iteration=30))
+                               reg.ICPConvergenceCriteria(relative_fitness=ICP_RELATIVE, relative_rmse=ICP_RELATIVE,
+                                                          max_iteration=30))
     return np.asarray(res.transformation, dtype=np.float64).copy()
 
 
