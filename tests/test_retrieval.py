@@ -37,8 +37,8 @@ def test_the_screen_ranks_the_shortlist_by_sub_sampled_matches(two_worlds):
     for i, j in WITHIN:  # every pair of one world scores above every pair across the worlds
         assert score[i, j] > max(score[a, b] for a in range(3) for b in range(3, 6))
     assert set(candidate_pairs(feats, 2, screen=300, voxel_size=0.05)) == WITHIN
-    # the shortlist bounds what is screened: a pair outside it is never a candidate
-    short = candidate_pairs(feats, 1, screen=300, shortlist=1, voxel_size=0.05)
+    # without query expansion the shortlist bounds what is screened: a pair outside it is never a candidate
+    short = candidate_pairs(feats, 1, screen=300, shortlist=1, voxel_size=0.05, expand=0)
     assert set(short) <= set(candidate_pairs(feats, 1)) | {(j, i) for i, j in candidate_pairs(feats, 1)}
     with pytest.raises(ValueError, match="voxel size"):
         candidate_pairs(feats, 2, screen=300)
@@ -66,6 +66,22 @@ def test_sequential_adds_the_next_scans_in_the_input_order(two_worlds):
     assert seq == plain | {(0, 1), (1, 2), (2, 3), (3, 4), (4, 5)}
     with pytest.raises(ValueError, match="sequential"):
         PipelineConfig(sequential=-1)
+
+
+def test_query_expansion_screens_the_partners_of_partners():
+    from mdgd_pyg.frontend.retrieval import expansion_pairs
+
+    # a chain 0-1-2-3 screened pairwise; 4 screened with nobody
+    screened = np.zeros((5, 5), dtype=bool)
+    score = np.zeros((5, 5))
+    for (a, b), v in {(0, 1): 0.9, (1, 2): 0.8, (2, 3): 0.7}.items():
+        screened[a, b] = screened[b, a] = True
+        score[a, b] = score[b, a] = v
+    assert expansion_pairs(score, screened, 2) == [(0, 2), (1, 3)]  # two hops, never a screened pair again
+    # one partner: 2's best is 1, whose best is 0; 3's best is 2, whose best is 1 (0 and 1 only reach each other)
+    assert expansion_pairs(score, screened, 1) == [(0, 2), (1, 3)]
+    screened[0, 2] = screened[2, 0] = screened[1, 3] = screened[3, 1] = True
+    assert expansion_pairs(score, screened, 3) == [(0, 3)]
 
 
 def test_auto_matches_every_pair_of_small_sets():
