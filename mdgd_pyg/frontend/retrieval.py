@@ -22,6 +22,10 @@ mutual match whose sampled end was drawn (a fifth of them), where sampling both 
 generated 4-room folder the one-sided screen kept 0.93 of the overlapping top-10 pairs at ``m = 30``, the two-sided
 one 0.89 (``benchmarks/results/retrieval.md``). Each scan's ``m`` best-screened pairs are its candidates. The
 shortlist and the screen are ``O(N shortlist)`` work, one job per scan.
+
+**Query expansion** (:func:`expansion_pairs`, docs/method.md §16): the best partners of a scan's best partners are
+screened too (at most ``EXPAND**2`` more per scan and round), which finds scans of the same place that the bag of
+words ranked low.
 """
 
 from __future__ import annotations
