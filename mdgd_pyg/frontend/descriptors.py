@@ -209,8 +209,8 @@ def compute_features(
         pcd.orient_normals_towards_camera_location(np.asarray(viewpoint, dtype=np.float64).reshape(3))
     down = np.asarray(pcd.points, dtype=np.float32)
     # FPFH is zero exactly where a point has no neighbour within the feature radius: the keypoints are drawn
-    # among the others, and FPFH is computed at them only (the same values as for the whole cloud, 40 % less time
-    # on 10-18 k-point room fragments with 2500 keypoints).
+    # among the others, and FPFH is computed at them only (the same values as for the whole cloud; on 10-18 k-point
+    # room fragments with 2500 keypoints FPFH took 40 % and the whole function 28 % less time, docs/method.md §18).
     valid = _with_neighbour(np.asarray(pcd.points), 5 * v)
     if len(valid) == 0:
         raise ScanReadError(f"scan with {len(pts)} points has no point with neighbours at voxel {v:g}; "
