@@ -266,6 +266,8 @@ def register_pair(
     """
     if method not in ("torch", "open3d"):
         raise ValueError(f"method must be 'torch' or 'open3d', got {method!r}")
+    if icp and (scan_a is None or scan_b is None or scan_a.points is None or scan_b.points is None):
+        raise ValueError("icp=True needs scan_a and scan_b with down-sampled points and normals")
     m = len(matches)
     if m < 3:
         return _failed(m, f"only {m} mutual matches; need >= 3")
@@ -290,12 +292,11 @@ def register_pair(
         inl = _residuals(T, src, dst) < r
         if inl.sum() >= 3:
             T = weighted_procrustes(src[inl], dst[inl])
-    if icp and int((_residuals(T, src, dst) < tau).sum()) >= icp_min_inliers:
-        if scan_a is None or scan_b is None or scan_a.points is None or scan_b.points is None:
-            raise ValueError("icp=True needs scan_a and scan_b with down-sampled points and normals")
+    inl = _residuals(T, src, dst) < tau
+    if icp and inl.sum() >= icp_min_inliers:
         cap = ICP_MAX_POINTS if icp_max_points is None else icp_max_points
         T = _icp(scan_a, scan_b, T, tau, cap, seed)
-    inl = _residuals(T, src, dst) < tau
+        inl = _residuals(T, src, dst) < tau
     n = int(inl.sum())
     return PairResult(T, n / m, _ipr(dst[inl], src[inl] @ T[:3, :3].T + T[:3, 3], plane_factor * voxel_size, seed),
                       m, n, True, "", drawn)
