@@ -69,3 +69,21 @@ def run_case(name: str, **override):
 
 def max_pose_difference(a, b) -> float:
     return float(np.abs(np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)).max())
+
+
+def platform_key() -> str:
+    """The float code paths a reference depends on: the machine and the SIMD level PyTorch dispatches to
+    (``x86_64-AVX2``). Open3D, NumPy and PyTorch pick kernels by CPU, and a RANSAC on floats that differ in the
+    last bits can take another sample, so a bit-level reference holds on one kind of CPU only."""
+    import platform
+
+    import torch
+
+    return f"{platform.machine()}-{torch.backends.cpu.get_cpu_capability()}"
+
+
+#: the legacy-ICP settings the references were recorded with (``module.attribute``: value): before the pairwise
+#: ICP had a source-point cap, an inlier gate and a looser stopping rule (later, measured changes:
+#: frontend/pairwise.py)
+LEGACY_ICP = {"mdgd_pyg.frontend.pairwise.ICP_MAX_POINTS": 0, "mdgd_pyg.frontend.pairwise.ICP_GATE": 0.0,
+              "mdgd_pyg.frontend.pairwise.ICP_RELATIVE": 1e-6}

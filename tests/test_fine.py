@@ -74,7 +74,7 @@ def test_joint_refinement_recovers_perturbed_poses(object_scene):
     assert np.median(re) < 0.1 * np.median(re0) and np.median(te) < 0.1 * np.median(te0)
     assert np.median(te) < 0.1 * v
     assert res.status[0] == "root" and all(st == "refined" for st in res.status[1:])
-    np.testing.assert_allclose(res.poses[0], start[0])  # the gauge is held
+    np.testing.assert_allclose(res.poses[0], start[0], atol=1e-12)  # the gauge is held (to rounding: 4e-50 on AVX2)
     assert res.crispness_after["median"] < 0.5 * res.crispness_before["median"]
     assert res.crispness_after["median"] <= 1.1 * res.crispness_gt["median"]
     assert res.moved_deg[1:].min() > 0.3  # each perturbed scan moved back by about its 1 degree

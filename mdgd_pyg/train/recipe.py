@@ -88,9 +88,11 @@ class Recipe:
 
     @classmethod
     def tiny(cls) -> Recipe:
-        """For tests: two 5-scan objects (one for training, one held out), a handful of steps."""
+        """For tests: two 5-scan objects (one for training, one held out), a handful of steps. 2000 keypoints: at
+        400 the held-out object's top-k graph held 2 connected scans on one CPU (3 on another), too few to
+        validate on; 1500 and 2000 gave a full graph on both scenes."""
         return cls(name="tiny", train_rooms=0, train_objects=1, val_rooms=0, val_objects=1, n_scans=5,
-                   frontend=PipelineConfig(max_keypoints=400, ransac_iterations=2000, progress=False),
+                   frontend=PipelineConfig(max_keypoints=2000, ransac_iterations=2000, progress=False),
                    overlap=OverlapConfig(steps=20, batch_size=64, val_every=10),
                    sync=SyncConfig(steps=4, batch_size=2, val_every=2), val_graphs_per_scene=1, workers=1)
 
