@@ -206,3 +206,59 @@ def test_a_file_changed_during_the_run_is_named_and_the_others_go_on(tmp_path):
     scene = compute_scene_features(inputs.sources, PipelineConfig(**FAST), digests=inputs.digests)
     assert scene.kept == [0, 2]
     assert len(scene.failed) == 1 and scene.failed[0][0] == 1 and "s1.npy" in str(scene.failed[0][1])
+
+
+def _random_poses(n, seed):
+    from mdgd_pyg.geometry import random_rotation
+
+    g = torch.Generator().manual_seed(seed)
+    P = np.tile(np.eye(4), (n, 1, 1))
+    P[:, :3, :3] = random_rotation(n, g).numpy()
+    P[:, :3, 3] = torch.randn(n, 3, generator=g, dtype=torch.float64).numpy()
+    return P
+
+
+def _links_case(link_poses):
+    """Six scans, groups {0, 1, 2} and {3, 4, 5} joined by strong pairs (100 inliers) at random poses, plus weak
+    pairs ``(i, j): T_ij`` (12 inliers) given by ``link_poses(P)`` from the true poses ``P``."""
+    from mdgd_pyg.frontend.jobs import PairRegistration
+    from mdgd_pyg.geometry import se3_inverse
+    from mdgd_pyg.pipeline.stages import RegisteredPairs
+
+    P = _random_poses(6, 3)
+    strong = [(0, 1), (1, 2), (0, 2), (3, 4), (4, 5)]
+    regs = {p: PairRegistration(se3_inverse(P[p[0]]) @ P[p[1]], 0.5, 0.5, 100, True) for p in strong}
+    for p, T in link_poses(P).items():
+        regs[p] = PairRegistration(T, 0.05, 0.5, 12, True)
+    return RegisteredPairs(regs, {p: "" for p in regs}), sorted(regs)
+
+
+def test_a_lone_weak_link_between_groups_is_left_out_and_two_agreeing_ones_are_kept():
+    from mdgd_pyg.config import PipelineConfig
+    from mdgd_pyg.geometry import se3_inverse
+    from mdgd_pyg.pipeline.stages import verify_links
+
+    cfg = PipelineConfig()
+    true = lambda P, i, j: se3_inverse(P[i]) @ P[j]  # noqa: E731
+    wrong = _random_poses(2, 9)
+    # two weak pairs that agree (the true poses): both kept
+    reg, chosen = _links_case(lambda P: {(2, 3): true(P, 2, 3), (0, 5): true(P, 0, 5)})
+    out = verify_links(6, reg, chosen, cfg, 0.05)
+    assert out.flags[(2, 3)] == out.flags[(0, 5)] == ""
+    # two chance alignments that disagree: both left out, the strong pairs untouched
+    reg, chosen = _links_case(lambda P: {(2, 3): wrong[0], (0, 5): wrong[1]})
+    out = verify_links(6, reg, chosen, cfg, 0.05)
+    assert out.flags[(2, 3)] == out.flags[(0, 5)] == "unverified link"
+    assert all(out.flags[p] == "" for p in [(0, 1), (1, 2), (0, 2), (3, 4), (4, 5)])
+    # one true and one wrong: neither is confirmed by a second
+    reg, chosen = _links_case(lambda P: {(2, 3): true(P, 2, 3), (0, 5): wrong[1]})
+    assert set(verify_links(6, reg, chosen, cfg, 0.05).flags.values()) == {"", "unverified link"}
+    # three weak pairs, two agreeing: those two kept, the odd one out left out
+    reg, chosen = _links_case(lambda P: {(2, 3): true(P, 2, 3), (0, 5): true(P, 0, 5), (1, 4): wrong[0]})
+    out = verify_links(6, reg, chosen, cfg, 0.05)
+    assert (out.flags[(2, 3)], out.flags[(0, 5)], out.flags[(1, 4)]) == ("", "", "unverified link")
+    # weak pairs that attach a group of fewer than LINK_MIN_GROUP scans are kept as they are
+    reg, chosen = _links_case(lambda P: {(2, 3): wrong[0]})
+    reg.registrations[(4, 5)] = reg.registrations[(4, 5)].__class__(reg.registrations[(4, 5)].T, 0.5, 0.5, 12, True)
+    out = verify_links(6, reg, chosen, cfg, 0.05)  # groups {0, 1, 2}, {3, 4}, {5}
+    assert out.flags[(4, 5)] == out.flags[(2, 3)] == ""

@@ -127,6 +127,19 @@ def _records(pairs, stats, score, chosen, registered, transforms) -> list[PairRe
     return out
 
 
+def _link_notes(names: Sequence[str], registered) -> list[str]:
+    """One warning naming the weak pairs :func:`~mdgd_pyg.pipeline.stages.verify_links` left out, if any."""
+    links = sorted(p for p, f in registered.flags.items() if f == "unverified link")
+    if not links:
+        return []
+    regs = registered.registrations
+    listed = ", ".join(f"{names[i]}-{names[j]} ({regs[(i, j)].n_inliers} inliers)" for i, j in links[:10])
+    more = f" and {len(links) - 10} more" if len(links) > 10 else ""
+    return [f"{len(links)} weak pair(s) would alone have joined groups of scans, and no second pair agreed on how: "
+            f"{listed}{more}; left out (the groups stay apart; if they do overlap, more scans of the overlap or a "
+            "larger --max-keypoints can join them)"]
+
+
 def _group_notes(names: Sequence[str], placed: np.ndarray, component: np.ndarray) -> list[str]:
     notes = []
     if not placed.all():
@@ -237,6 +250,8 @@ def register_scans(
         chosen = stages.choose_pairs(score, candidates, config)
     with times("pairwise"):
         registered = stages.register_pairs(feats, matches, chosen, score, voxel, config, executor, cache, keys)
+    link_notes = _link_notes(inputs.names, registered)
+    _warn(link_notes)
     with times("init"):
         used = registered.used(chosen)
         if not used:
@@ -287,7 +302,8 @@ def register_scans(
         edges=graph.edge_index.numpy().copy(), times=dict(times), graph=graph,
         points=[np.asarray(f.points if getattr(f, "points", None) is not None else f.keypoints) for f in feats],
         voxel_size=float(voxel), scale=float(graph.scale.item()), overlap=score, skipped=inputs.skipped,
-        warnings=[*inputs.notes, *notes, *group_notes, *(fine.notes if fine else fine_skipped)], config=config,
+        warnings=[*inputs.notes, *notes, *link_notes, *group_notes, *(fine.notes if fine else fine_skipped)],
+        config=config,
         sources=[str(Path(scans[k]).expanduser().resolve()) if isinstance(scans[k], (str, Path)) else None
                  for k in inputs.kept],
         cache_dir=None if cache is None else str(Path(cache.root).resolve()), fine=fine, quality=quality,

@@ -17,7 +17,9 @@ class PairRecord:
 
     ``T_ij`` (4x4, maps scan j into scan i) and the registration fields are ``None`` for pairs that were not
     registered. ``flag`` is ``""`` for a pair used in the pose graph, otherwise why it was not
-    (``"not chosen"``, ``"registration failed"``, ``"too few inliers"``, ``"free-space conflict"``, ``"pruned"``).
+    (``"not chosen"``, ``"registration failed"``, ``"too few inliers"``, ``"free-space conflict"``, ``"pruned"``,
+    ``"unverified link"``: a weak pair that alone would have joined two groups,
+    :func:`~mdgd_pyg.pipeline.stages.verify_links`).
     ``bridge``: registered to join groups the top-k pairs left apart. ``residual``: median NN distance
     (``graph="pruned"`` only). ``free_space``: the fraction of one scan's points that ``T_ij`` puts in the other's
     observed free space (:func:`~mdgd_pyg.frontend.visibility.free_space_violation`; ``None`` unless

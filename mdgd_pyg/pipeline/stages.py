@@ -23,8 +23,8 @@ from mdgd_pyg.geometry import se3_inverse
 from mdgd_pyg.graph.construction import k_eff
 
 __all__ = ["NEEDS_OVERLAP_ESTIMATE", "candidate_pairs", "overlap_scores", "choose_pairs", "pair_flag",
-           "RegisteredPairs", "register_pairs", "components", "pose_graph", "synchronise", "refine_pairs",
-           "fine_joint", "fine_quality"]
+           "RegisteredPairs", "register_pairs", "verify_links", "components", "pose_graph", "synchronise",
+           "refine_pairs", "fine_joint", "fine_quality"]
 
 # Synchronisers whose edge_conf overlap column must be an overlap estimate (the OverlapNet's), not a ranking.
 NEEDS_OVERLAP_ESTIMATE = ("mdgd",)
@@ -140,7 +140,80 @@ def register_pairs(features: Sequence[ScanFeatures], matches: dict[Pair, Matches
     out = RegisteredPairs(regs, flags)
     if config.graph == "sparse" and config.bridge:
         out = _bridge(out, features, matches, chosen, score, voxel_size, config, cache, keys)
-    return out
+    return verify_links(len(features), out, chosen, config, voxel_size)
+
+
+#: :func:`verify_links`: a pair is strong from this many times ``config.min_inliers`` RANSAC inliers; links between
+#: groups of at least this many scans are checked; two weak links agree within this rotation (degrees) and this many
+#: voxels at the linked group's centre
+LINK_STRONG, LINK_MIN_GROUP, LINK_AGREE_DEG, LINK_AGREE_VOXELS = 3, 3, 10.0, 10.0
+
+
+def verify_links(n: int, registered: RegisteredPairs, chosen: Sequence[Pair], config: PipelineConfig,
+                 voxel_size: float) -> RegisteredPairs:
+    """Flag the weak pairs that alone join two groups of scans: ``"unverified link"``.
+
+    The strong used pairs (at least ``LINK_STRONG * config.min_inliers`` inliers) split the scans into groups; a
+    weak pair (fewer inliers) between two groups of ``LINK_MIN_GROUP`` or more scans each is kept only if another
+    weak pair between the same groups implies the same transform from one group's frame into the other's (each
+    group's frame from the spanning tree of its strong pairs, most inliers first). Unrelated scan sets in one
+    folder are joined by chance alignments of a few look-alike corners (10-20 inliers on generated objects,
+    against 146 for the median pair of one object); two such chance alignments do not agree. A weak pair that
+    attaches a smaller group is kept as before: on the 8-scan demo room, two scans hang on one right and two wrong
+    weak pairs (no second right one), and the synchroniser sorts them out. On the kitchen, the bunny, the
+    turntable and generated rooms every scan is in one strong group, so nothing changes there
+    (docs/method.md §19)."""
+    regs = registered.registrations
+    used = registered.used(chosen)
+    strong = [p for p in used if regs[p].n_inliers >= LINK_STRONG * config.min_inliers]
+    comp = components(n, strong)
+    size = np.bincount(comp, minlength=n)
+    links: dict[tuple[int, int], list[Pair]] = {}
+    for p in used:
+        a, b = int(comp[p[0]]), int(comp[p[1]])
+        if a != b and min(size[a], size[b]) >= LINK_MIN_GROUP:
+            links.setdefault((min(a, b), max(a, b)), []).append(p)
+    if not links:
+        return registered
+    P = _tree_poses(n, strong, regs)
+    flags = dict(registered.flags)
+    for (A, B), pairs in links.items():
+        X = []  # each weak pair's map from B's frame into A's
+        for i, j in pairs:
+            T = np.asarray(regs[(i, j)].T, dtype=np.float64)  # scan j into scan i
+            X.append(P[i] @ T @ se3_inverse(P[j]) if comp[i] == A else P[j] @ se3_inverse(T) @ se3_inverse(P[i]))
+        X = np.stack(X)
+        centre = np.append(P[comp == B][:, :3, 3].mean(0), 1.0)
+        R = X[:, :3, :3]
+        cos = (np.einsum("aij,bij->ab", R, R) - 1.0) / 2.0
+        angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        at = X @ centre
+        dist = np.linalg.norm(at[:, None, :3] - at[None, :, :3], axis=2)
+        agree = (angle <= LINK_AGREE_DEG) & (dist <= LINK_AGREE_VOXELS * voxel_size)
+        best = int(np.argmax(agree.sum(1)))
+        keep = agree[best] if agree[best].sum() >= 2 else np.zeros(len(pairs), dtype=bool)
+        for p, k in zip(pairs, keep, strict=True):
+            if not k:
+                flags[p] = "unverified link"
+    return RegisteredPairs(regs, flags, registered.bridges)
+
+
+def _tree_poses(n: int, pairs: Sequence[Pair], regs: dict) -> np.ndarray:
+    """``(n, 4, 4)`` scan -> group frame poses along a maximum spanning tree (by inliers) of ``pairs`` (each group's
+    first scan at the identity; scans in no pair too)."""
+    import networkx as nx
+
+    G = nx.Graph()
+    G.add_nodes_from(range(n))
+    G.add_weighted_edges_from((i, j, regs[(i, j)].n_inliers) for i, j in pairs)
+    P = np.tile(np.eye(4), (n, 1, 1))
+    mst = nx.maximum_spanning_tree(G)
+    for tree in (mst.subgraph(c) for c in nx.connected_components(mst)):
+        root = min(tree.nodes)
+        for u, v in nx.bfs_edges(tree, root):
+            T = np.asarray(regs[(min(u, v), max(u, v))].T, dtype=np.float64)
+            P[v] = P[u] @ T if u < v else P[u] @ se3_inverse(T)  # T_uv maps v into u
+    return P
 
 
 def _bridge(done: RegisteredPairs, features, matches, chosen: Sequence[Pair], score: np.ndarray,
