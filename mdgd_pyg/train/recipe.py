@@ -89,8 +89,8 @@ class Recipe:
     @classmethod
     def tiny(cls) -> Recipe:
         """For tests: two 5-scan objects (one for training, one held out), a handful of steps. 2000 keypoints: at
-        400 the held-out object's top-k graph held 2 connected scans on one CPU (3 on another), too few to
-        validate on; 1500 and 2000 gave a full graph on both scenes."""
+        400 the held-out object's top-k graph held 2 connected scans on an AVX2 machine (enough on the first CI
+        machine), too few to validate on; at 1500 and 2000 both scenes gave usable graphs there."""
         return cls(name="tiny", train_rooms=0, train_objects=1, val_rooms=0, val_objects=1, n_scans=5,
                    frontend=PipelineConfig(max_keypoints=2000, ransac_iterations=2000, progress=False),
                    overlap=OverlapConfig(steps=20, batch_size=64, val_every=10),
