@@ -11,7 +11,7 @@ translation also in voxels of the set's separate run), and in the mixed run how 
 into and how many pose-graph pairs join two sets (the sets share no surface, so each such pair is wrong).
 
 Run:  OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_mixed.py [--sets object:101:21 object:102:20 ...]
-          [--executor local:2] [--repeat 1]
+          [--executor serial|local:2|ray|dask] [--repeat 1]
 """
 
 from __future__ import annotations
@@ -38,8 +38,7 @@ def run(scans, executor_spec):
     from mdgd_pyg.executors import make_executor
     from mdgd_pyg.pipeline import register_scans
 
-    ex = make_executor(executor_spec, workers=int(executor_spec.split(":")[1]) if ":" in executor_spec else 2) \
-        if executor_spec != "none" else None
+    ex = make_executor(executor_spec, workers=2)  # None for "serial"
     try:
         t0 = time.perf_counter()
         res = register_scans(list(scans), progress=False, executor=ex)
@@ -58,13 +57,13 @@ def set_errors(res, idx, scene):
     sel = scene.gt_overlap[i, j] >= 0.3
     P = np.where(res.placed[idx][:, None, None], res.poses[idx], np.nan)
     re, te = relative_errors(P, scene.gt_poses, np.stack((i[sel], j[sel]), 1))
-    return float(np.nanmedian(re)), float(np.nanmedian(te)), float(np.isnan(re).mean())
+    return float(np.nanmedian(re)), float(np.nanmedian(te))
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sets", nargs="+", default=list(DEFAULT_SETS), help="kind:seed:n_scans per set")
-    ap.add_argument("--executor", default="none", help="none (in this process), local:W, ray, dask")
+    ap.add_argument("--executor", default="serial", help="serial (in this process), local[:W], ray, dask")
     ap.add_argument("--repeat", type=int, default=1, help="run both ways this many times, alternating")
     args = ap.parse_args(argv)
     scenes = load_sets(args.sets)
@@ -89,8 +88,8 @@ def main(argv=None) -> int:
     for s, idx in enumerate(where):
         set_of[idx] = s
     for s, (sc, spec) in enumerate(zip(scenes, args.sets, strict=True)):
-        re0, te0, _ = set_errors(sep_res[s], np.arange(sc.n_scans), sc)
-        re1, te1, miss = set_errors(mix_res, where[s], sc)
+        re0, te0 = set_errors(sep_res[s], np.arange(sc.n_scans), sc)
+        re1, te1 = set_errors(mix_res, where[s], sc)
         groups = len(np.unique(mix_res.component[where[s]][mix_res.placed[where[s]]]))
         v = sep_res[s].voxel_size
         print(f"| {spec} | {sc.n_scans} | {np.median([t[s] for t in sep_t]):.1f} | {re0:.3f} / {te0 * 1e3:.2f} / "

@@ -71,7 +71,7 @@ def run_config(name: str, n: int, per_room: int, keypoints: int) -> dict:
     settings, spec = CONFIGS[name]
     scans, gt, room, ov = floor_scene(n, per_room)
     t0 = time.perf_counter()
-    ex = make_executor(spec, workers=int(spec.split(":")[1]) if spec and ":" in spec else 2)
+    ex = make_executor(spec, workers=2)  # "local:1" etc. name their own worker count
     try:
         res = register_scans(scans, voxel_size=0.05, max_keypoints=keypoints, progress=False, executor=ex, **settings)
     finally:

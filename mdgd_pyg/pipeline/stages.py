@@ -19,7 +19,7 @@ from mdgd_pyg.frontend.descriptors import ScanFeatures
 from mdgd_pyg.frontend.jobs import PairRegistration, icp_job
 from mdgd_pyg.frontend.matching import Matches
 from mdgd_pyg.frontend.stages import Pair, PairStatistics, map_jobs, register_scene_pairs
-from mdgd_pyg.geometry import se3_inverse
+from mdgd_pyg.geometry import geodesic_angle, se3_inverse
 from mdgd_pyg.graph.construction import k_eff
 
 __all__ = ["NEEDS_OVERLAP_ESTIMATE", "candidate_pairs", "overlap_scores", "choose_pairs", "pair_flag",
@@ -185,8 +185,7 @@ def verify_links(n: int, registered: RegisteredPairs, chosen: Sequence[Pair], co
         X = np.stack(X)
         centre = np.append(P[comp == B][:, :3, 3].mean(0), 1.0)
         R = X[:, :3, :3]
-        cos = (np.einsum("aij,bij->ab", R, R) - 1.0) / 2.0
-        angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        angle = np.degrees(geodesic_angle(R[:, None], R[None]))
         at = X @ centre
         dist = np.linalg.norm(at[:, None, :3] - at[None, :, :3], axis=2)
         agree = (angle <= LINK_AGREE_DEG) & (dist <= LINK_AGREE_VOXELS * voxel_size)
