@@ -31,6 +31,7 @@ import torch
 
 from mdgd_pyg.errors import FormatError
 from mdgd_pyg.geometry import (
+    column_bounds,
     geodesic_angle,
     matrix_to_quaternion,
     project_to_so3,
@@ -503,8 +504,9 @@ def _world_boxes(points: Sequence[np.ndarray], poses: np.ndarray) -> tuple[np.nd
     lo, hi = [], []
     for p, P in zip(points, poses, strict=True):
         w = np.asarray(p, dtype=np.float64) @ P[:3, :3].T + P[:3, 3]
-        lo.append(w.min(0) if len(w) else np.full(3, np.inf))
-        hi.append(w.max(0) if len(w) else np.full(3, -np.inf))
+        b = column_bounds(w) if len(w) else (np.full(3, np.inf), np.full(3, -np.inf))
+        lo.append(b[0])
+        hi.append(b[1])
     return np.array(lo), np.array(hi)
 
 

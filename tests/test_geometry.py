@@ -312,3 +312,19 @@ def test_random_rotation_is_uniform_enough():
     assert R.mean(0).abs().max() < 0.05
     ang = G.geodesic_angle(torch.eye(3, dtype=R.dtype).expand_as(R), R)
     assert abs(ang.mean().item() - (math.pi / 2 + 2 / math.pi)) < 0.03
+
+
+def test_column_bounds_and_finite_rows_equal_numpys_row_reductions():
+    """The per-column helpers give exactly NumPy's ``min(0)``, ``max(0)`` and ``isfinite(.).all(1)``, dtype kept."""
+    from mdgd_pyg.geometry import column_bounds, finite_rows
+
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(5000, 3)).astype(np.float32)
+    lo, hi = column_bounds(pts)
+    assert lo.dtype == np.float32 and np.array_equal(lo, pts.min(0)) and np.array_equal(hi, pts.max(0))
+    q = rng.integers(-50, 50, (300, 4))
+    assert all(np.array_equal(a, b) for a, b in zip(column_bounds(q), (q.min(0), q.max(0)), strict=True))
+    bad = pts.astype(np.float64)
+    bad[[3, 70, 71]] = [[np.nan, 0, 0], [0, 0, np.inf], [-np.inf, np.nan, 1]]
+    ok = finite_rows(bad)
+    assert np.array_equal(ok, np.isfinite(bad).all(1)) and ok.sum() == len(bad) - 3

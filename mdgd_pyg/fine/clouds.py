@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mdgd_pyg.geometry import voxel_keys
+from mdgd_pyg.geometry import column_bounds, voxel_keys
 from mdgd_pyg.io.sources import ScanSource, load_points
 
 __all__ = ["SPACING_SAMPLE", "fine_scales", "ScanPyramid", "voxel_centroids", "pyramid_job"]
@@ -49,7 +49,7 @@ def voxel_centroids(points: np.ndarray, voxel: float) -> np.ndarray:
     """The centroid of the points in each occupied cell of a grid of ``voxel`` (origin at the points' minimum):
     ``(M, 3)`` float64 from ``points (K, 3)``, in cell-key order. Open3D's ``voxel_down_sample`` gives the same
     cells; this is about twice as fast on a 260 k-point fragment (one sort instead of a hash map)."""
-    keys = voxel_keys(np.floor((points - points.min(0)) / voxel).astype(np.int64))
+    keys = voxel_keys(np.floor((points - column_bounds(points)[0]) / voxel).astype(np.int64))
     _, inv, count = np.unique(keys, return_inverse=True, return_counts=True)
     out = np.empty((len(count), 3))
     for c in range(3):
@@ -98,6 +98,6 @@ def pyramid_job(points: ScanSource, scales: tuple[float, ...], max_points: int, 
             else:
                 nrm.append(None)
             cloud = down
-    lo, hi = pts.min(0), pts.max(0)
+    lo, hi = column_bounds(pts)
     return ScanPyramid(tuple(out[::-1]), tuple(nrm[::-1]), float(np.linalg.norm(hi - lo) / 2),
                        tuple(float(s) for s in scales))

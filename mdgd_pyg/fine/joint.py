@@ -36,7 +36,7 @@ import numpy as np
 
 from mdgd_pyg.fine.clouds import ScanPyramid
 from mdgd_pyg.fine.result import FinePair, FineResult
-from mdgd_pyg.geometry import geodesic_angle, so3_exp, voxel_keys
+from mdgd_pyg.geometry import column_bounds, geodesic_angle, so3_exp, voxel_keys
 
 __all__ = ["JointSettings", "joint_refine"]
 
@@ -157,8 +157,10 @@ class _Level:
         rng = np.random.default_rng(seed + level)
         cell = [pyramids[i].scales[level] * np.sqrt(max(len(p), 1) / samples) for i, p in enumerate(self.pts)]
         self.sample = [_even_sample(p, samples, c, offset, rng) for p, c in zip(self.pts, cell, strict=True)]
-        self.lo = np.array([p.min(0) if len(p) else np.zeros(3) for p in self.pts])
-        self.hi = np.array([p.max(0) if len(p) else np.zeros(3) for p in self.pts])
+        bounds = [column_bounds(p) if len(p) else (np.zeros(3), np.zeros(3)) for p in self.pts]
+        self.lo = np.array([b[0] for b in bounds])
+        self.hi = np.array([b[1] for b in bounds])
+        self.mean = [p.points[level].mean(0) for p in pyramids]  # each scan's centre, for the degenerate test
 
     def world_boxes(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         corners = np.stack([np.where(np.array(m)[None, :], self.hi, self.lo) for m in np.ndindex(2, 2, 2)], 1)
@@ -444,7 +446,7 @@ def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Seq
             for inner in range(cfg.inner_steps):  # Gauss-Newton steps on these correspondences
                 H, g, cost = _normal_equations(corrs, P, n, c)
                 for k in np.flatnonzero(free):
-                    centre_k = P[k, :3, :3] @ pyramids[k].points[level].mean(0) + P[k, :3, 3]
+                    centre_k = P[k, :3, :3] @ lv.mean[k] + P[k, :3, 3]
                     prior, axes = _degenerate_prior(H.diag[k], centre_k, pyramids[k].radius, cfg.degenerate)
                     if prior is not None:
                         H.diag[k] += prior

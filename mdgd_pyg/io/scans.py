@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from mdgd_pyg.errors import FormatError, ScanReadError
-from mdgd_pyg.geometry import make_se3, quaternion_to_matrix
+from mdgd_pyg.geometry import finite_rows, make_se3, quaternion_to_matrix
 
 __all__ = ["Scan", "SCAN_SUFFIXES", "read_scan", "read_scan_data", "write_ply", "read_stanford_conf",
            "scan_display_names"]
@@ -83,7 +83,7 @@ def _clean(path: Path, scan: Scan, notes: list[str] | None = None) -> Scan:
         raise ScanReadError(f"{path}: expected (K, 3) points, got shape {pts.shape}")
     if len(pts) == 0:
         raise ScanReadError(f"{path}: the scan holds no points")
-    ok = np.isfinite(pts).all(1)
+    ok = finite_rows(pts)
     if not ok.all():
         n_bad = int((~ok).sum())
         if n_bad == len(pts):

@@ -79,7 +79,9 @@ def as_points(arr: Any, name: str) -> np.ndarray:
     pts = np.asarray(arr, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ScanReadError(f"{name}: expected an array of shape (K, 3), got {pts.shape}")
-    finite = np.isfinite(pts).all(1)
+    from mdgd_pyg.geometry import finite_rows
+
+    finite = finite_rows(pts)
     if not finite.any():
         raise ScanReadError(f"{name}: no finite points (empty, or all NaN/inf); drop this scan")
     if not finite.all():
