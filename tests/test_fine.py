@@ -189,6 +189,64 @@ def test_a_step_that_raises_the_cost_is_rejected(object_scene, monkeypatch):
     np.testing.assert_allclose(res.poses, start, atol=1e-12)
 
 
+def test_anderson_acceleration_speeds_up_a_slow_fixed_point_iteration():
+    """On ``x <- A x + b`` with a slow contraction (eigenvalues up to 0.95), the accelerated iteration reaches
+    the fixed point to 1e-8 in under a fifth of the steps the plain one needs (hundreds)."""
+    from mdgd_pyg.fine.joint import _Anderson
+
+    rng = np.random.default_rng(0)
+    Q = np.linalg.qr(rng.normal(size=(12, 12)))[0]
+    A = Q @ np.diag(np.linspace(0.2, 0.95, 12)) @ Q.T
+    b = rng.normal(size=12)
+    star = np.linalg.solve(np.eye(12) - A, b)
+
+    def steps(m: int) -> int:
+        accel, x = _Anderson(m), np.zeros(12)
+        for k in range(1, 1000):
+            g = A @ x + b
+            x = (accel.step(x, g) if m else None)
+            x = g if x is None else x
+            if np.linalg.norm(x - star) < 1e-8 * np.linalg.norm(star):
+                return k
+        return 1000
+
+    plain, fast = steps(0), steps(5)
+    assert plain > 300 and fast < plain / 5
+
+
+def test_chart_coordinates_round_trip(object_scene):
+    from mdgd_pyg.fine.joint import _chart, _unchart
+
+    s, gt = object_scene
+    start = _perturb(gt, 3.0, 0.1, seed=4)
+    np.testing.assert_allclose(_unchart(_chart(start, gt), gt), start, atol=1e-12)
+    np.testing.assert_allclose(_chart(gt, gt), 0.0, atol=1e-12)
+
+
+def test_accelerated_refinement_matches_the_plain_one_and_survives_bad_extrapolations(object_scene, monkeypatch):
+    """Anderson-accelerated levels (the default, 8 finest iterations) are as accurate as 12 plain iterations;
+    an extrapolation that fits worse is taken back, so even one that overshoots every time (ten plain steps at
+    once) does not spoil the result; the root stays exactly put."""
+    import mdgd_pyg.fine.joint as joint
+
+    s, gt = object_scene
+    v = s.voxel_size
+    start = _perturb(gt, 1.0, 2 * v, seed=1)
+    plain = _run(s.scans, start, v, settings=JointSettings(anderson=0, iterations_fine=12))
+    fast = _run(s.scans, start, v)
+    re_p, te_p = relative_errors(plain.poses, gt)
+    re_f, te_f = relative_errors(fast.poses, gt)
+    assert np.median(te_f) <= 1.2 * np.median(te_p) and np.median(re_f) <= 1.2 * np.median(re_p)
+    assert np.median(te_f) < 0.1 * v
+    np.testing.assert_array_equal(fast.poses[0], plain.poses[0])  # held as exactly as without acceleration
+
+    monkeypatch.setattr(joint._Anderson, "step", lambda self, x, g: x + 10.0 * (g - x))
+    wild = _run(s.scans, start, v)
+    re_w, te_w = relative_errors(wild.poses, gt)
+    assert np.median(te_w) < 0.1 * v and np.median(te_w) <= 1.5 * np.median(te_p)
+    assert np.median(re_w) <= 1.5 * np.median(re_p)
+
+
 def test_groups_keep_their_own_gauge(object_scene):
     s, gt = object_scene
     group = np.array([0, 0, 0, 1, 1, 1])

@@ -17,7 +17,14 @@ At each resolution ``s`` of :func:`~mdgd_pyg.fine.clouds.fine_scales` and each i
    (Geman-McClure, ``c = kernel * s``), linearised in left perturbations ``P_k <- Exp(xi_k) P_k`` about the scene
    centre, by iteratively reweighted Gauss-Newton with Marquardt damping. The gauge: each group's root (the scan
    whose pose the synchroniser fixed) is held. A step that raises ``E`` (same correspondences) is rejected and
-   the damping raised; the level ends when the largest step is below ``tol * s``.
+   the damping raised; the level ends when the largest step is below ``tol * s``;
+4. **Anderson acceleration** of the alternation (associate, step), as in Pavlov et al., "AA-ICP" (2018), and
+   Zhang et al., "Fast and Robust Iterative Closest Point" (2021): the next poses are the combination of the last
+   ``m`` iterates that best cancels their steps, in the chart ``xi_k`` of each pose about the level's start
+   (``P_k = Exp(xi_k) P_k^0``). It is kept only if the mean robust cost per correspondence at its own fresh
+   correspondences is no higher than at the previous iterate's; otherwise the plain iterate is taken and the
+   history cleared. Associate-and-step converges linearly, slowly where scans slide along each other
+   (docs/method.md §15.2).
 
 Safeguards: a scan with no correspondence at a resolution keeps its pose there; a scan whose normal equations
 are degenerate along some directions (a plane: in-plane translations and the rotation about its normal; a line)
@@ -36,7 +43,7 @@ import numpy as np
 
 from mdgd_pyg.fine.clouds import ScanPyramid
 from mdgd_pyg.fine.result import FinePair, FineResult
-from mdgd_pyg.geometry import column_bounds, geodesic_angle, so3_exp, voxel_keys
+from mdgd_pyg.geometry import column_bounds, geodesic_angle, so3_exp, so3_log, voxel_keys
 
 __all__ = ["JointSettings", "joint_refine"]
 
@@ -49,10 +56,11 @@ class JointSettings:
     matched into each overlapping scan at the coarse levels and at the finest (the result's accuracy is set
     there: on a generated object 500 random points per scan left 0.047 deg median pair error, 1000 or 2000 even
     ones 0.027 and 0.026). iterations, iterations_fine: at most, per coarse level and at the finest (on the
-    generated handheld room, 6 at the finest left the median pair error 1.06 / 1.12 times the GT-ICP floor in
-    rotation / translation, 12 brought it to 1.04 / 1.09 for 15 % more time; the coarse levels stop earlier on
-    their looser tolerance). inner_steps: Gauss-Newton steps per association (3 with 12 finest iterations:
-    1.01 / 1.05 on the handheld room, 0.3 s more on the kitchen). min_corr: correspondences for a pair to count.
+    generated handheld room without acceleration, 12 at the finest left the median pair error 1.07 / 1.06 times the
+    GT-ICP floor in rotation / translation, 40 reached 1.04 / 0.99 in twice the time; with Anderson acceleration,
+    8 reach 1.08 / 1.01 in two thirds of the time of 12 plain ones; the coarse levels stop earlier on their looser
+    tolerance). inner_steps: Gauss-Newton steps per association (3 with 12 plain finest iterations: 1.01 / 1.05
+    on the handheld room of 2026-12-18, 0.3 s more on the kitchen). min_corr: correspondences for a pair to count.
     min_fraction: also at least this fraction of the sample of the scan matched (0: off). On the turntable, where
     every two views' boxes meet, 0.1 cut the stage from 61 s to 41 s and lowered its errors (0.42 / 0.39 -> 0.39 /
     0.37 of the floor); on the handheld room it raised the translation ratio from 1.09 to 1.12 (weak pairs there
@@ -64,6 +72,8 @@ class JointSettings:
     scan radius, or translation): a coarse level only has to bring the next one into its basin.
     degenerate: a direction of a scan's normal equations whose eigenvalue is below this fraction of the largest
     is held. report_points: points per scan whose residual the result keeps (for the report's colouring).
+    anderson: Anderson acceleration's history (iterates combined; 0: off). On the kitchen fragments it reached
+    in 5 finest iterations the cost that plain iterations reach in 11 (docs/method.md §15.2).
     """
 
     distance: float = 2.0
@@ -71,7 +81,7 @@ class JointSettings:
     samples: int = 500
     samples_fine: int = 1000
     iterations: int = 6
-    iterations_fine: int = 12
+    iterations_fine: int = 8
     inner_steps: int = 1
     min_corr: int = 30
     min_fraction: float = 0.0
@@ -81,6 +91,7 @@ class JointSettings:
     degenerate: float = 1e-2
     report_points: int = 1000
     seed: int = 0
+    anderson: int = 5
 
 
 def _exp_se3(xi: np.ndarray) -> np.ndarray:
@@ -89,6 +100,42 @@ def _exp_se3(xi: np.ndarray) -> np.ndarray:
     out[:, :3, :3] = so3_exp(np.ascontiguousarray(xi[:, :3], dtype=np.float64))
     out[:, :3, 3] = xi[:, 3:]
     return out
+
+
+def _chart(P: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """``(K, 6)`` coordinates ``(omega, v)`` of poses ``P (K, 4, 4)`` about ``ref (K, 4, 4)``: the inverse of
+    :func:`_unchart`."""
+    w = so3_log(np.ascontiguousarray(P[:, :3, :3] @ ref[:, :3, :3].transpose(0, 2, 1)))
+    v = P[:, :3, 3] - np.einsum("kij,kj->ki", so3_exp(np.ascontiguousarray(w)), ref[:, :3, 3])
+    return np.concatenate((w, v), 1)
+
+
+def _unchart(u: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """The poses ``Exp(u_k) ref_k`` (:func:`_exp_se3`) of coordinates ``u (K, 6)``."""
+    return _exp_se3(u) @ ref
+
+
+class _Anderson:
+    """Anderson acceleration (type II) of a fixed-point iteration ``x <- G(x)`` on pose coordinates: from the last
+    ``m + 1`` pairs ``(g_i = G(x_i), f_i = g_i - x_i)``, the next point is ``g_k - dG gamma`` with ``gamma`` the
+    least-squares solution of ``dF gamma = f_k`` (``dG``, ``dF``: differences of consecutive ``g``, ``f``)."""
+
+    def __init__(self, m: int):
+        self.m, self.g, self.f = m, [], []
+
+    def reset(self) -> None:
+        self.g, self.f = [], []
+
+    def step(self, x: np.ndarray, g: np.ndarray) -> np.ndarray | None:
+        """Record ``G(x) = g``; the extrapolated point, or ``None`` while the history holds a single pair."""
+        self.g = (self.g + [g.ravel()])[-(self.m + 1):]
+        self.f = (self.f + [g.ravel() - x.ravel()])[-(self.m + 1):]
+        if len(self.g) < 2:
+            return None
+        dG = np.diff(np.stack(self.g, 1), axis=1)
+        dF = np.diff(np.stack(self.f, 1), axis=1)
+        gamma = np.linalg.lstsq(dF, self.f[-1], rcond=None)[0]
+        return (self.g[-1] - dG @ gamma).reshape(g.shape)
 
 
 def _rho(r: np.ndarray, c: float) -> np.ndarray:
@@ -419,6 +466,9 @@ def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Seq
         lam = 1e-4
         tol = cfg.tol if finest else cfg.tol_coarse
         pairs = None
+        # Anderson acceleration: the level's start poses anchor the chart; ``plain`` is the iterate that the
+        # extrapolated ``P`` replaced (taken back if ``P`` fits worse), ``last`` the previous iterate's mean cost.
+        ref, accel, plain, last = P.copy(), _Anderson(cfg.anderson), None, np.inf
         for it in range(cfg.iterations_fine if finest else cfg.iterations):
             todo = lv.pairs(P, group, placed, d) if pairs is None else pairs
             corrs = [cr for cr in associate_all(lv, todo, P, d)
@@ -442,6 +492,13 @@ def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Seq
             if not free.any():
                 break
             touched |= free
+            if cfg.anderson > 0:
+                mean = _cost(corrs, P, c) / max(sum(len(cr.q) for cr in corrs), 1)
+                if plain is not None and mean > last:  # the extrapolation fits worse: back to the plain iterate
+                    P, plain = plain, None
+                    accel.reset()
+                    continue
+                last, plain, x = mean, None, _chart(P, ref)
             stalled = converged = False
             for inner in range(cfg.inner_steps):  # Gauss-Newton steps on these correspondences
                 H, g, cost = _normal_equations(corrs, P, n, c)
@@ -470,6 +527,12 @@ def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Seq
                     break
             if stalled or converged:
                 break
+            if cfg.anderson > 0:
+                ext = accel.step(x, _chart(P, ref))
+                if ext is not None:  # only this iteration's free scans move (the roots stay exactly put)
+                    P, plain = np.where(free[:, None, None], _unchart(ext, ref), P), P
+        if plain is not None:  # the level ended on an extrapolation not yet checked: keep the plain iterate
+            P = plain
     # The finest level's objective at the global and at the refined poses, with fresh correspondences each.
     # An independent sample (another seed, the grid shifted by half a cell) judges the result.
     lv = _Level(pyramids, len(scales) - 1, placed, cfg.samples_fine, cfg.seed + 1000, cache, offset=0.5, pool=pool)
