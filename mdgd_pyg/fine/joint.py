@@ -448,7 +448,8 @@ def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Seq
     fixed = np.zeros(n, dtype=bool)
     fixed[list(roots)] = True
     # Work about the centre of the placed scans: rotations about a far origin are nearly translations.
-    centre = np.mean([poses[i, :3, :3] @ p.points[-1].mean(0) + poses[i, :3, 3] for i, p in enumerate(pyramids)
+    means = [p.points[-1].mean(0) for p in pyramids]  # each scan's centre in its frame
+    centre = np.mean([poses[i, :3, :3] @ means[i] + poses[i, :3, 3] for i in range(n)
                       if placed[i]], axis=0)
     shift = np.eye(4)
     shift[:3, 3] = -centre
@@ -576,7 +577,7 @@ def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Seq
     for p in pairs:
         overlapping[p.i] = overlapping[p.j] = True
     for k in range(n):
-        m = pyramids[k].points[-1].mean(0)
+        m = means[k]
         moved[k] = np.linalg.norm((out_poses[k, :3, :3] - poses[k, :3, :3]) @ m + out_poses[k, :3, 3] - poses[k, :3, 3])
         if not placed[k]:
             status.append("not placed")
