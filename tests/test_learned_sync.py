@@ -242,3 +242,44 @@ def test_weight_floor_override_is_applied_for_one_call(net):
         assert torch.allclose(learned_synchronize(pg, net), P1)
     finally:
         net.weight_floor = 0.0
+
+
+def test_preloading_builds_the_shipped_network_once(monkeypatch):
+    """``preload_default_sync_model`` loads the network on a background thread; a caller that asks meanwhile waits
+    for that load instead of building a second one, and a preload whose load fails leaves the error to the caller."""
+    import threading
+
+    import mdgd_pyg.sync.learned as L
+    import mdgd_pyg.weights as W
+    from mdgd_pyg.errors import FormatError
+
+    calls, started, release = [], threading.Event(), threading.Event()
+
+    def slow_load():
+        calls.append(threading.current_thread().name)
+        started.set()
+        release.wait(5)
+        return torch.nn.Identity()
+
+    monkeypatch.setattr(L, "_DEFAULT_MODEL", {})
+    monkeypatch.setattr(W, "load_sync_net", slow_load)
+    L.preload_default_sync_model()
+    assert started.wait(5)
+    got = []
+    asker = threading.Thread(target=lambda: got.append(L.default_sync_model()))
+    asker.start()
+    release.set()
+    asker.join(5)
+    assert calls == ["mdgd-preload-sync"] and isinstance(got[0], torch.nn.Identity)
+    assert L.default_sync_model() is got[0]
+    L.preload_default_sync_model()  # loaded: nothing to do
+    assert len(calls) == 1
+
+    def broken():
+        raise FormatError("no weights")
+
+    monkeypatch.setattr(L, "_DEFAULT_MODEL", {})
+    monkeypatch.setattr(W, "load_sync_net", broken)
+    L.preload_default_sync_model()
+    with pytest.raises(FormatError, match="no weights"):
+        L.default_sync_model()

@@ -231,6 +231,10 @@ def register_scans(
                          "free_space=0")
     ground_truth = _ground_truth(ground_truth)
     times, t_all = _StageTimes(), time.perf_counter()
+    if config.sync == "mdgd":  # the network builds while the scans are read (a one-off 0.3 s per process)
+        from mdgd_pyg.sync.learned import preload_default_sync_model
+
+        preload_default_sync_model()
     with times("read"):  # each input read, checked and measured (voxel size, spacing), then only its path kept
         inputs = read_inputs(scans, names, config.on_bad_input, measure=features is None or config.fine == "joint",
                              executor=executor, threads=config.job_threads(executor), progress=config.progress)

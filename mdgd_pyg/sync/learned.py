@@ -28,6 +28,7 @@ decides which edges to trust, the classical solver supplies the last degree of p
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Sequence
 
 import numpy as np
@@ -41,18 +42,38 @@ from mdgd_pyg.graph.construction import translation_scale as derive_scale  # the
 from mdgd_pyg.sync.api import graph_value, register_method, synchronize_components
 from mdgd_pyg.sync.problem import SyncOutput, SyncProblem
 
-__all__ = ["learned_synchronize", "default_sync_model", "set_default_sync_model", "derive_scale", "component_graph"]
+__all__ = ["learned_synchronize", "default_sync_model", "preload_default_sync_model", "set_default_sync_model",
+           "derive_scale", "component_graph"]
 
 _DEFAULT_MODEL: dict[str, torch.nn.Module] = {}
+_LOADING = threading.Lock()  # one load at a time: a caller waits for a load already under way
 
 
 def default_sync_model() -> torch.nn.Module:
     """The shipped MotionSyncNet (eval mode), loaded on first use; raises FormatError when no weights ship."""
-    if "sync" not in _DEFAULT_MODEL:
-        from mdgd_pyg.weights import load_sync_net
+    with _LOADING:
+        if "sync" not in _DEFAULT_MODEL:
+            from mdgd_pyg.weights import load_sync_net
 
-        _DEFAULT_MODEL["sync"] = load_sync_net()
-    return _DEFAULT_MODEL["sync"]
+            _DEFAULT_MODEL["sync"] = load_sync_net()
+        return _DEFAULT_MODEL["sync"]
+
+
+def preload_default_sync_model() -> None:
+    """Start loading :func:`default_sync_model` on a background thread, if it is not loaded yet. Building the
+    network costs 0.3 s once per process (PyG renders and imports each MessagePassing class's ``propagate``;
+    unpickling the weights): :func:`~mdgd_pyg.pipeline.register_scans` starts it before reading the scans, whose
+    file reads and KD-trees leave the interpreter free. A failed load is left to the next call, which raises."""
+    if "sync" in _DEFAULT_MODEL:
+        return
+
+    def load() -> None:
+        try:
+            default_sync_model()
+        except Exception:  # noqa: BLE001 - reported by the synchronisation stage's own call
+            pass
+
+    threading.Thread(target=load, name="mdgd-preload-sync", daemon=True).start()
 
 
 def set_default_sync_model(model: torch.nn.Module | None) -> None:
