@@ -74,6 +74,8 @@ class JointSettings:
     is held. report_points: points per scan whose residual the result keeps (for the report's colouring).
     anderson: Anderson acceleration's history (iterates combined; 0: off). On the kitchen fragments it reached
     in 5 finest iterations the cost that plain iterations reach in 11 (docs/method.md §15.2).
+    check_samples: points per scan of the independent sample that judges the result at the end (the undo test
+    and the per-pair overlaps and residuals of the report; docs/method.md §15.3).
     """
 
     distance: float = 2.0
@@ -92,6 +94,7 @@ class JointSettings:
     report_points: int = 1000
     seed: int = 0
     anderson: int = 5
+    check_samples: int = 500
 
 
 def _exp_se3(xi: np.ndarray) -> np.ndarray:
@@ -536,7 +539,7 @@ def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Seq
             P = plain
     # The finest level's objective at the global and at the refined poses, with fresh correspondences each.
     # An independent sample (another seed, the grid shifted by half a cell) judges the result.
-    lv = _Level(pyramids, len(scales) - 1, placed, cfg.samples_fine, cfg.seed + 1000, cache, offset=0.5, pool=pool)
+    lv = _Level(pyramids, len(scales) - 1, placed, cfg.check_samples, cfg.seed + 1000, cache, offset=0.5, pool=pool)
     d, c = cfg.distance * scales[-1], cfg.kernel * scales[-1]
 
     def final_corrs(Q):

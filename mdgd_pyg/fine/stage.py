@@ -82,14 +82,17 @@ def refine_jointly(points: Sequence[ScanSource], poses: np.ndarray, voxel_size: 
 
 def _pyramids(points: Sequence[ScanSource], scales: tuple[float, ...], threads: int, normals: tuple[int, ...],
               executor: Any = None, progress: bool = False) -> list:
-    """:func:`~mdgd_pyg.fine.clouds.pyramid_job` of each scan: on the ``executor`` (``threads`` each), else on
-    ``threads`` threads here, one each (reading, the voxel sort and its bincounts release the GIL: 0.50 -> 0.34 s
-    for the six kitchen fragments on two cores, a one-off timing; benchmarks/bench_threads.py times the stage)."""
+    """:func:`~mdgd_pyg.fine.clouds.pyramid_job` of each scan: on the ``executor`` (``threads`` each), else
+    ``threads`` at once on threads here, with ``threads`` Open3D threads each. Reading, the voxel sort and its
+    bincounts release the GIL (0.50 -> 0.34 s for the six kitchen fragments on two cores, a one-off timing); Open3D's
+    normal estimation holds it, so there every core serves one job at a time: the 36 turntable views' pyramids took
+    1.5 s instead of 2.3 s with one Open3D thread per job (the kitchen's 0.32 s instead of 0.34-0.38 s; the same
+    clouds and normals, which do not depend on the thread count)."""
     from mdgd_pyg.frontend.stages import map_jobs, thread_split
 
-    pool, per_job = thread_split(threads, executor)
-    return map_jobs(pyramid_job, [(p, scales, MAX_POINTS, per_job, normals) for p in points], executor, progress,
-                    "fine", pool)
+    pool, _ = thread_split(threads, executor)
+    return map_jobs(pyramid_job, [(p, scales, MAX_POINTS, threads, normals) for p in points], executor, progress,
+                    "fine", pool, threads)
 
 
 def _level_normals(scales: tuple[float, ...], settings: JointSettings) -> tuple[int, ...]:
