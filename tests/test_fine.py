@@ -396,3 +396,32 @@ def test_a_scan_outside_the_groups_is_left_alone(object_scene):
                                  resolutions={0: (s.voxel_size, sp), 1: (s.voxel_size, sp)})
     assert res.status[5] == "not placed" and len(clouds.points[5]) == 0
     np.testing.assert_array_equal(res.poses[5], poses[5])
+
+
+def test_stacked_normal_equations_equal_the_per_pair_world_frame_ones():
+    """The stacked, scan-frame linearisation (one set of arrays, blocks mapped to world perturbations) gives the
+    same Gauss-Newton system, cost and residuals as summing each pair's world-frame Jacobians."""
+    import mdgd_pyg.fine.joint as joint
+
+    rng = np.random.default_rng(0)
+    n = 5
+    P = np.tile(np.eye(4), (n, 1, 1))
+    for k in range(n):
+        P[k, :3, :3] = so3_exp(rng.normal(size=3))
+        P[k, :3, 3] = 2 * rng.normal(size=3)
+    corrs = []
+    for a, b in [(0, 1), (1, 0), (1, 3), (3, 1), (2, 4), (0, 4), (4, 0)]:
+        m = int(rng.integers(5, 40))
+        nrm = rng.normal(size=(m, 3))
+        corrs.append(joint._Corr(a, b, rng.normal(size=(m, 3)), nrm / np.linalg.norm(nrm, axis=1, keepdims=True),
+                                 rng.normal(size=(m, 3))))
+    stack = joint._Stack(corrs)
+    H, g, cost = joint._normal_equations(stack, P, n, 0.7)
+    H0, g0, cost0 = joint._normal_equations_per_pair(corrs, P, n, 0.7)
+    assert cost == pytest.approx(cost0, rel=1e-12)
+    np.testing.assert_allclose(H.diag, H0.diag, rtol=1e-10, atol=1e-10 * np.abs(H0.diag).max())
+    np.testing.assert_allclose(g, g0, rtol=1e-10, atol=1e-10 * np.abs(g0).max())
+    assert sorted(H.off) == sorted(H0.off)
+    for key in H0.off:
+        np.testing.assert_allclose(H.off[key], H0.off[key], atol=1e-10 * np.abs(H0.off[key]).max())
+    np.testing.assert_allclose(stack.residual(P), np.concatenate([cr.residual(P) for cr in corrs]), atol=1e-12)

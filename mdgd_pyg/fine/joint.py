@@ -266,9 +266,120 @@ class _Hessian:
     off: dict
 
 
-def _normal_equations(corrs: Sequence[_Corr], P: np.ndarray, n: int, c: float):
+class _Stack:
+    """One association's correspondences as one set of arrays: block ``j`` (columns ``bounds[j]:bounds[j + 1]``)
+    holds ``corrs[j]``, scan ``b[j]``'s sample points ``q`` matched to scan ``a[j]``'s points ``p``, normals ``n``,
+    each stored as ``(3, M)`` (one contiguous row per coordinate). Residuals and normal equations then cost a few
+    array operations over all correspondences and two or three per block, where a loop over the pairs cost a
+    dozen per pair (docs/method.md §15.2)."""
+
+    def __init__(self, corrs: Sequence[_Corr]):
+        self.a = np.array([cr.a for cr in corrs], dtype=np.int64)
+        self.b = np.array([cr.b for cr in corrs], dtype=np.int64)
+        self.bounds = np.concatenate(([0], np.cumsum([len(cr.q) for cr in corrs], dtype=np.int64)))
+        self.p, self.n, self.q = (
+            np.ascontiguousarray(np.concatenate([getattr(cr, f) for cr in corrs]).T) if corrs else np.zeros((3, 0))
+            for f in "pnq")
+
+    def __len__(self) -> int:
+        return int(self.bounds[-1])
+
+    def in_a(self, P: np.ndarray, normals: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+        """``(y, m)``, ``(3, M)``: each ``q`` mapped into scan ``a``'s frame (``y = T_ab q``, ``T_ab = P_a^-1 P_b``)
+        and, with ``normals``, each normal turned into scan ``b``'s frame (``m = R_ab^T n``)."""
+        T = np.linalg.solve(P[self.a], P[self.b])
+        y = np.empty_like(self.q)
+        m = np.empty_like(self.n) if normals else None
+        for j in range(len(self.a)):
+            s, e = self.bounds[j], self.bounds[j + 1]
+            np.matmul(T[j, :3, :3], self.q[:, s:e], out=y[:, s:e])
+            y[:, s:e] += T[j, :3, 3:]
+            if normals:
+                np.matmul(T[j, :3, :3].T, self.n[:, s:e], out=m[:, s:e])
+        return y, m
+
+    def residual(self, P: np.ndarray) -> np.ndarray:
+        """``(M,)`` point-to-plane residuals ``n . (T_ab q - p)`` (the same as ``(R_a n) . (P_b q - P_a p)``)."""
+        y, _ = self.in_a(P, normals=False)
+        y -= self.p
+        return _dot3(self.n, y)
+
+
+def _dot3(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Column-wise dot products of ``(3, M)`` arrays."""
+    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+
+
+def _cross3(u: np.ndarray, v: np.ndarray, out: np.ndarray) -> None:
+    """Column-wise ``u x v`` of ``(3, M)`` arrays, written to ``out (3, M)``."""
+    np.subtract(u[1] * v[2], u[2] * v[1], out=out[0])
+    np.subtract(u[2] * v[0], u[0] * v[2], out=out[1])
+    np.subtract(u[0] * v[1], u[1] * v[0], out=out[2])
+
+
+def _to_world(P: np.ndarray) -> np.ndarray:
+    """``(N, 6, 6)`` maps ``A_k`` from a left (world) perturbation ``xi = (omega, v)`` of ``P_k``
+    (``P_k <- [[Exp(omega), v], [0, 1]] P_k``) to the right (scan-frame) one ``eta`` with the same first-order
+    effect (``P_k <- P_k [[Exp(eta_omega), eta_v], [0, 1]]``): ``eta_omega = R^T omega``,
+    ``eta_v = R^T (v - t x omega)``."""
+    R, t = P[:, :3, :3], P[:, :3, 3]
+    Rt = R.transpose(0, 2, 1)
+    tx = np.zeros((len(P), 3, 3))
+    tx[:, 0, 1], tx[:, 0, 2], tx[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
+    tx[:, 1, 0], tx[:, 2, 0], tx[:, 2, 1] = t[:, 2], -t[:, 1], t[:, 0]
+    A = np.zeros((len(P), 6, 6))
+    A[:, :3, :3] = A[:, 3:, 3:] = Rt
+    A[:, 3:, :3] = -Rt @ tx
+    return A
+
+
+def _normal_equations(st: _Stack, P: np.ndarray, n: int, c: float):
     """``H`` (:class:`_Hessian` of ``6n x 6n``), ``g (n, 6)`` and the robust cost at ``P`` (left perturbations
-    about the world origin)."""
+    about the world origin) of the stacked correspondences ``st``.
+
+    Each correspondence is linearised in scan ``a``'s frame, in right perturbations ``eta`` of both scans: with
+    ``y = T_ab q``, ``m = R_ab^T n`` and ``r = n . (y - p)``, ``dr/d eta_a = (n x y, -n)`` and
+    ``dr/d eta_b = (q x m, m)``. One ``13 x 13`` product per block gives its ``J^T W J`` and ``J^T W r``; those
+    are mapped to the world perturbations by :func:`_to_world` (``H_ab = A_a^T H^eta_ab A_b``)."""
+    y, m = st.in_a(P)
+    X = np.empty((13, len(st)))
+    np.subtract(y, st.p, out=X[0:3])
+    r = X[12]
+    r[:] = _dot3(st.n, X[0:3])
+    w = _weight(r, c)
+    cost = float(_rho(r, c).sum())
+    _cross3(st.n, y, X[0:3])
+    np.negative(st.n, out=X[3:6])
+    _cross3(st.q, m, X[6:9])
+    X[9:12] = m
+    G = np.empty((len(st.a), 13, 13))
+    for j in range(len(st.a)):
+        s, e = st.bounds[j], st.bounds[j + 1]
+        Xj = X[:, s:e]
+        np.matmul(Xj * w[s:e], Xj.T, out=G[j])
+    A = _to_world(P)
+    Aa, Ab = A[st.a], A[st.b]
+    AaT, AbT = Aa.transpose(0, 2, 1), Ab.transpose(0, 2, 1)
+    Haa, Hbb, Hab = AaT @ G[:, :6, :6] @ Aa, AbT @ G[:, 6:12, 6:12] @ Ab, AaT @ G[:, :6, 6:12] @ Ab
+    Hd = np.zeros((n, 6, 6))
+    np.add.at(Hd, st.a, Haa)
+    np.add.at(Hd, st.b, Hbb)
+    g = np.zeros((n, 6))
+    np.add.at(g, st.a, np.einsum("kji,kj->ki", Aa, G[:, :6, 12]))
+    np.add.at(g, st.b, np.einsum("kji,kj->ki", Ab, G[:, 6:12, 12]))
+    off: dict = {}
+    for j, (a, b) in enumerate(zip(st.a.tolist(), st.b.tolist(), strict=True)):
+        if (a, b) in off:
+            off[(a, b)] += Hab[j]
+        elif (b, a) in off:
+            off[(b, a)] += Hab[j].T
+        else:
+            off[(a, b)] = Hab[j].copy()
+    return _Hessian(Hd, off), g, cost
+
+
+def _normal_equations_per_pair(corrs: Sequence[_Corr], P: np.ndarray, n: int, c: float):
+    """:func:`_normal_equations` in the world frame, one pair at a time (the reference it is tested against)."""
     Hd = np.zeros((n, 6, 6))
     off: dict = {}
     g = np.zeros((n, 6))
@@ -394,8 +505,9 @@ def _solve(H: _Hessian, g: np.ndarray, free: np.ndarray, lam: float) -> np.ndarr
     return step
 
 
-def _cost(corrs: Sequence[_Corr], P: np.ndarray, c: float) -> float:
-    return float(sum(_rho(cr.residual(P), c).sum() for cr in corrs))
+def _cost(corrs: _Stack | Sequence[_Corr], P: np.ndarray, c: float) -> float:
+    st = corrs if isinstance(corrs, _Stack) else _Stack(corrs)
+    return float(_rho(st.residual(P), c).sum())
 
 
 def _median_abs(corrs: Sequence[_Corr], P: np.ndarray) -> float:
@@ -496,8 +608,9 @@ def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Seq
             if not free.any():
                 break
             touched |= free
+            stack = _Stack(corrs)
             if cfg.anderson > 0:
-                mean = _cost(corrs, P, c) / max(sum(len(cr.q) for cr in corrs), 1)
+                mean = _cost(stack, P, c) / max(len(stack), 1)
                 if plain is not None and mean > last:  # the extrapolation fits worse: back to the plain iterate
                     P, plain = plain, None
                     accel.reset()
@@ -505,7 +618,7 @@ def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Seq
                 last, plain, x = mean, None, _chart(P, ref)
             stalled = converged = False
             for inner in range(cfg.inner_steps):  # Gauss-Newton steps on these correspondences
-                H, g, cost = _normal_equations(corrs, P, n, c)
+                H, g, cost = _normal_equations(stack, P, n, c)
                 for k in np.flatnonzero(free):
                     centre_k = P[k, :3, :3] @ lv.mean[k] + P[k, :3, 3]
                     prior, axes = _degenerate_prior(H.diag[k], centre_k, pyramids[k].radius, cfg.degenerate)
@@ -515,7 +628,7 @@ def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Seq
                 for _ in range(6):
                     step = _solve(H, g, free, lam)
                     P_new = _exp_se3(step.reshape(-1, 6)) @ P
-                    if _cost(corrs, P_new, c) < cost:
+                    if _cost(stack, P_new, c) < cost:
                         P, lam = P_new, max(lam / 3, 1e-7)
                         accepted += 1
                         break
