@@ -47,8 +47,8 @@ class ScanPyramid:
 
 def voxel_centroids(points: np.ndarray, voxel: float) -> np.ndarray:
     """The centroid of the points in each occupied cell of a grid of ``voxel`` (origin at the points' minimum):
-    ``(M, 3)`` float64 from ``points (K, 3)``, in cell-key order. Open3D's ``voxel_down_sample`` gives the same
-    cells; this is about twice as fast on a 260 k-point fragment (one sort instead of a hash map)."""
+    ``(M, 3)`` float64 from ``points (K, 3)``, in cell-key order. Open3D's ``voxel_down_sample`` (grid shifted by half
+    a cell, hash-map order) is about twice as slow on a 260 k-point fragment (a hash map instead of one sort)."""
     keys = voxel_keys(np.floor((points - column_bounds(points)[0]) / voxel).astype(np.int64))
     _, inv, count = np.unique(keys, return_inverse=True, return_counts=True)
     out = np.empty((len(count), 3))
@@ -61,7 +61,9 @@ def pyramid_job(points: ScanSource, scales: tuple[float, ...], max_points: int, 
                 all_normals: int | tuple[int, ...] = 40000) -> ScanPyramid:
     """Voxel-down-sample ``points (K, 3)`` (or the file of a :class:`~mdgd_pyg.io.sources.ScanFile`, read by the
     job) at each of ``scales``: the finest level from the points
-    (:func:`voxel_centroids`), each coarser one from the next finer level (Open3D; a centroid of centroids, cheaper).
+    (:func:`voxel_centroids`), each coarser one from the next finer level (a centroid of centroids, cheaper; also
+    :func:`voxel_centroids`, which releases the GIL in its sort: Open3D's ``voxel_down_sample`` holds it, and the
+    handheld room's 40 pyramids took 3.4 s with it on two threads).
     A level keeps at most ``max_points`` points: beyond it, an evenly spaced ``max_points`` of its points in
     cell-key order (lines of cells: a spread-out subset; a second, coarser voxel pass gave the same accuracy and
     cost 0.09 s more per room fragment).
@@ -81,23 +83,19 @@ def pyramid_job(points: ScanSource, scales: tuple[float, ...], max_points: int, 
     out, nrm = [], []
     limits = (all_normals,) * len(scales) if isinstance(all_normals, int) else tuple(all_normals)
     with limit_threads(threads):
-        cloud = None
+        level = pts
         for s, limit in zip(reversed(scales), reversed(limits), strict=True):  # fine to coarse
-            if cloud is None:
-                down = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(voxel_centroids(pts, s)))
-            else:
-                down = cloud.voxel_down_sample(s)
-            k = len(down.points)
+            level = voxel_centroids(level, s)
+            k = len(level)
             if k > max_points:
-                keep = (np.arange(max_points) * (k / max_points)).astype(np.int64)
-                down = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(down.points)[keep]))
-            out.append(np.asarray(down.points, dtype=np.float32))
-            if len(down.points) <= limit:
+                level = level[(np.arange(max_points) * (k / max_points)).astype(np.int64)]
+            out.append(level.astype(np.float32))
+            if len(level) <= limit:
+                down = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(level))
                 down.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(10))
                 nrm.append(np.asarray(down.normals, dtype=np.float32))
             else:
                 nrm.append(None)
-            cloud = down
     lo, hi = column_bounds(pts)
     return ScanPyramid(tuple(out[::-1]), tuple(nrm[::-1]), float(np.linalg.norm(hi - lo) / 2),
                        tuple(float(s) for s in scales))
