@@ -343,8 +343,9 @@ def voxel_keys(q: np.ndarray) -> np.ndarray:
     lexicographically (so ``np.unique`` on the keys picks the same points, in the same order, as
     ``np.unique(q, axis=0)``, which sorts rows and is about ten times slower). Grids too large to pack into 62 bits
     fall back to the rows' rank."""
-    q = q - column_bounds(q)[0]
-    span = column_bounds(q)[1] + 1
+    lo, hi = column_bounds(q)
+    q = q - lo
+    span = hi - lo + 1
     if float(span[0]) * float(span[1]) * float(span[2]) >= 2.0**62:  # cannot pack: rows as they are
         return np.unique(q, axis=0, return_inverse=True)[1].ravel()
     return (q[:, 0] * span[1] + q[:, 1]) * span[2] + q[:, 2]

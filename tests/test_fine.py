@@ -398,6 +398,33 @@ def test_a_scan_outside_the_groups_is_left_alone(object_scene):
     np.testing.assert_array_equal(res.poses[5], poses[5])
 
 
+def _world_frame_normal_equations(corrs, P: np.ndarray, n: int, c: float):
+    """The reference for ``joint._normal_equations``: each pair's residuals ``(R_a n) . (P_b q - P_a p)`` and their
+    Jacobians in left (world) perturbations, summed one pair at a time (docs/method.md §15.2)."""
+    from mdgd_pyg.fine.joint import _rho, _weight
+
+    Hd, off, g, cost, resid = np.zeros((n, 6, 6)), {}, np.zeros((n, 6)), 0.0, []
+    for cr in corrs:
+        a, b = cr.a, cr.b
+        xa, xb = cr.p @ P[a, :3, :3].T + P[a, :3, 3], cr.q @ P[b, :3, :3].T + P[b, :3, 3]
+        nw = cr.n @ P[a, :3, :3].T
+        r = np.einsum("ij,ij->i", nw, xb - xa)
+        resid.append(r)
+        w = _weight(r, c)
+        cost += float(_rho(r, c).sum())
+        Ja = np.concatenate((np.cross(nw, xb - xa) - np.cross(xa, nw), -nw), 1)  # d r / d xi_a
+        Jb = np.concatenate((np.cross(xb, nw), nw), 1)  # d r / d xi_b
+        Hd[a] += Ja.T @ (Ja * w[:, None])
+        Hd[b] += Jb.T @ (Jb * w[:, None])
+        if (b, a) in off:
+            off[(b, a)] += Jb.T @ (Ja * w[:, None])
+        else:
+            off[(a, b)] = off.get((a, b), 0.0) + Ja.T @ (Jb * w[:, None])
+        g[a] += (Ja * w[:, None]).T @ r
+        g[b] += (Jb * w[:, None]).T @ r
+    return Hd, off, g, cost, np.concatenate(resid)
+
+
 def test_stacked_normal_equations_equal_the_per_pair_world_frame_ones():
     """The stacked, scan-frame linearisation (one set of arrays, blocks mapped to world perturbations) gives the
     same Gauss-Newton system, cost and residuals as summing each pair's world-frame Jacobians."""
@@ -417,11 +444,11 @@ def test_stacked_normal_equations_equal_the_per_pair_world_frame_ones():
                                  rng.normal(size=(m, 3))))
     stack = joint._Stack(corrs)
     H, g, cost = joint._normal_equations(stack, P, n, 0.7)
-    H0, g0, cost0 = joint._normal_equations_per_pair(corrs, P, n, 0.7)
+    diag0, off0, g0, cost0, resid0 = _world_frame_normal_equations(corrs, P, n, 0.7)
     assert cost == pytest.approx(cost0, rel=1e-12)
-    np.testing.assert_allclose(H.diag, H0.diag, rtol=1e-10, atol=1e-10 * np.abs(H0.diag).max())
+    np.testing.assert_allclose(H.diag, diag0, rtol=1e-10, atol=1e-10 * np.abs(diag0).max())
     np.testing.assert_allclose(g, g0, rtol=1e-10, atol=1e-10 * np.abs(g0).max())
-    assert sorted(H.off) == sorted(H0.off)
-    for key in H0.off:
-        np.testing.assert_allclose(H.off[key], H0.off[key], atol=1e-10 * np.abs(H0.off[key]).max())
-    np.testing.assert_allclose(stack.residual(P), np.concatenate([cr.residual(P) for cr in corrs]), atol=1e-12)
+    assert sorted(H.off) == sorted(off0)
+    for key in off0:
+        np.testing.assert_allclose(H.off[key], off0[key], atol=1e-10 * np.abs(off0[key]).max())
+    np.testing.assert_allclose(stack.residual(P), resid0, atol=1e-12)

@@ -160,11 +160,6 @@ class _Corr:
     n: np.ndarray
     q: np.ndarray
 
-    def residual(self, P: np.ndarray) -> np.ndarray:
-        Pa, Pb = P[self.a], P[self.b]
-        xa, xb = self.p @ Pa[:3, :3].T + Pa[:3, 3], self.q @ Pb[:3, :3].T + Pb[:3, 3]
-        return np.einsum("ij,ij->i", self.n @ Pa[:3, :3].T, xb - xa)
-
 
 def _even_sample(points: np.ndarray, n: int, cell: float, offset: float, rng) -> np.ndarray:
     """About ``n`` of ``points (K, 3)``: one random point per occupied cell of a grid of ``cell`` (shifted by
@@ -248,12 +243,6 @@ def _strongest(pairs: Sequence[tuple[int, int]], counts: Sequence[int], per_scan
         for k in sorted(ks, key=lambda k: -counts[k])[:per_scan]:
             keep[k] = True
     return keep
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise ``a x b`` of ``(M, 3)`` arrays (``np.cross`` costs more in its axis handling than in the sums)."""
-    return np.stack((a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
-                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), 1)
 
 
 @dataclass
@@ -378,36 +367,6 @@ def _normal_equations(st: _Stack, P: np.ndarray, n: int, c: float):
     return _Hessian(Hd, off), g, cost
 
 
-def _normal_equations_per_pair(corrs: Sequence[_Corr], P: np.ndarray, n: int, c: float):
-    """:func:`_normal_equations` in the world frame, one pair at a time (the reference it is tested against)."""
-    Hd = np.zeros((n, 6, 6))
-    off: dict = {}
-    g = np.zeros((n, 6))
-    cost = 0.0
-    for cr in corrs:
-        a, b = cr.a, cr.b
-        Pa, Pb = P[a], P[b]
-        xa, xb = cr.p @ Pa[:3, :3].T + Pa[:3, 3], cr.q @ Pb[:3, :3].T + Pb[:3, 3]
-        nw = cr.n @ Pa[:3, :3].T
-        r = np.einsum("ij,ij->i", nw, xb - xa)
-        w = _weight(r, c)
-        cost += float(_rho(r, c).sum())
-        Ja = np.concatenate((_cross(nw, xb - xa) - _cross(xa, nw), -nw), 1)  # d r / d xi_a
-        Jb = np.concatenate((_cross(xb, nw), nw), 1)  # d r / d xi_b
-        wJa, wJb = Ja * w[:, None], Jb * w[:, None]
-        Hd[a] += Ja.T @ wJa
-        Hd[b] += Jb.T @ wJb
-        if (a, b) in off:
-            off[(a, b)] += Ja.T @ wJb
-        elif (b, a) in off:
-            off[(b, a)] += Jb.T @ wJa
-        else:
-            off[(a, b)] = Ja.T @ wJb
-        g[a] += wJa.T @ r
-        g[b] += wJb.T @ r
-    return _Hessian(Hd, off), g, cost
-
-
 def _degenerate_prior(Hkk: np.ndarray, centre: np.ndarray, radius: float, ratio: float):
     """The weak directions of one scan's 6x6 block: ``(prior (6, 6) to add, [(kind, world axis), ...])``.
 
@@ -511,8 +470,8 @@ def _cost(corrs: _Stack | Sequence[_Corr], P: np.ndarray, c: float) -> float:
 
 
 def _median_abs(corrs: Sequence[_Corr], P: np.ndarray) -> float:
-    r = [np.abs(cr.residual(P)) for cr in corrs]
-    return float(np.median(np.concatenate(r))) if r and sum(len(x) for x in r) else float("nan")
+    st = _Stack(corrs)
+    return float(np.median(np.abs(st.residual(P)))) if len(st) else float("nan")
 
 
 def _fmt_axis(v: np.ndarray) -> str:
