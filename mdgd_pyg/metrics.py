@@ -442,9 +442,9 @@ class Crispness:
             have a point of another scan within ``max_distance``; ``nan`` when no point has one.
         n_points: how many points those are. coverage: their fraction of all points.
         max_distance: the neighbour radius used.
-        per_point: one ``(K_i,)`` array per scan: each point's distance to the nearest other scan's tangent plane
-            (``nan``: no other scan within ``max_distance``, or not measured), e.g. to colour a merged cloud by
-            residual.
+        per_point: one ``(K_i,)`` array per scan: the distance of the nearest point of another scan from each
+            point's tangent plane (``nan``: no other scan within ``max_distance``, or not measured), e.g. to colour
+            a merged cloud by residual.
         queried: one index array per scan: the points that were measured (all, unless ``max_queries``).
     """
 
@@ -476,17 +476,17 @@ def local_normals(tree, points: np.ndarray, idx: np.ndarray, k: int = 10) -> np.
 
 class LazyNormals:
     """Normals of one cloud's points ``(K, 3)`` (``tree``: its ``cKDTree``), each estimated by
-    :func:`local_normals` the first time it is asked for: ``normals[idx]``."""
+    :func:`local_normals` from ``k`` neighbours the first time it is asked for: ``normals[idx]``."""
 
-    def __init__(self, tree, points: np.ndarray):
-        self.tree, self.points = tree, points
+    def __init__(self, tree, points: np.ndarray, k: int = 10):
+        self.tree, self.points, self.k = tree, points, k
         self.values = np.zeros((len(points), 3))
         self.done = np.zeros(len(points), dtype=bool)
 
     def __getitem__(self, idx: np.ndarray) -> np.ndarray:
         todo = np.unique(idx[~self.done[idx]])
         if todo.size:
-            self.values[todo] = local_normals(self.tree, self.points, todo)
+            self.values[todo] = local_normals(self.tree, self.points, todo, self.k)
             self.done[todo] = True
         return self.values[idx]
 
@@ -514,13 +514,14 @@ def crispness(points: Sequence[np.ndarray], normals: Sequence[np.ndarray] | None
               use: Sequence[bool] | np.ndarray | None = None, max_queries: int | None = None,
               seed: int = 0, cache: dict | None = None) -> Crispness:
     """Point-to-plane agreement of overlapping scans placed by ``poses`` (a wall seen by two scans should be one
-    surface): for every point of scan ``i``, the distance ``|n_y . (x - y)|`` to the nearest point ``y`` of any
-    other scan within ``max_distance`` (``n_y`` that scan's normal at ``y``).
+    surface): for every point ``x`` of scan ``i``, the distance ``|n_x . (x - y)|`` of the nearest point ``y`` of
+    any other scan within ``max_distance`` from ``x``'s tangent plane (``n_x`` scan ``i``'s normal at ``x``: only the
+    measured points need a normal).
 
     Args:
         points, normals: ``N`` arrays ``(K_i, 3)`` in each scan's own frame (evaluate at the data's own spacing:
-            the distances cannot resolve less than about the spacing's noise). ``normals=None``: estimated where
-            needed (:func:`local_normals`).
+            the distances cannot resolve less than about the spacing's noise). ``normals=None``: estimated at the
+            measured points (:func:`local_normals`).
         cache: a dict to keep each scan's KD-tree and normals in (scan frame) between calls on the same points,
             e.g. the same clouds at several sets of poses.
         poses: ``(N, 4, 4)`` scan->world.
@@ -546,20 +547,23 @@ def crispness(points: Sequence[np.ndarray], normals: Sequence[np.ndarray] | None
     plane = [np.full(len(q), np.nan) for q in query]
     cache = {} if cache is None else cache
     for i in np.flatnonzero(use):
+        if len(pts[i]) == 0:
+            continue
         xi = pts[i][query[i]]
+        ni = _tree_and_normals(cache, i, pts[i], None if normals is None else normals[i])[1][query[i]]
         for j in np.flatnonzero(use):
-            if i == j or len(pts[i]) == 0 or len(pts[j]) == 0:
+            if i == j or len(pts[j]) == 0:
                 continue
             if np.any(lo[i] > hi[j] + max_distance) or np.any(lo[j] > hi[i] + max_distance):
                 continue
-            tree, nrm = _tree_and_normals(cache, j, pts[j], None if normals is None else normals[j])
+            tree = _tree_and_normals(cache, j, pts[j], None if normals is None else normals[j])[0]
             T = np.linalg.solve(P[j], P[i])  # scan i into scan j: distances are the same in j's frame
             x = xi @ T[:3, :3].T + T[:3, 3]
             d, k = tree.query(x, k=1, distance_upper_bound=max_distance)
             hit = np.isfinite(d) & (d < best[i])
             if hit.any():
                 best[i][hit] = d[hit]
-                plane[i][hit] = np.abs(np.einsum("ij,ij->i", x[hit] - pts[j][k[hit]], nrm[k[hit]]))
+                plane[i][hit] = np.abs(np.einsum("ij,ij->i", x[hit] - pts[j][k[hit]], ni[hit] @ T[:3, :3].T))
     per_point = []
     for i in range(n):
         full = np.full(len(pts[i]), np.nan)

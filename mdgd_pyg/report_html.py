@@ -91,8 +91,8 @@ def shown_points(result, max_points: int = HTML_MAX_POINTS) -> dict:
                       use=use & (np.asarray(sizes) > 0), max_queries=share, seed=0)
         sel = {i: np.asarray(c.queried[i]) for i in range(n) if sizes[i] > 0}
         residual = {i: c.per_point[i][sel[i]] for i in sel}
-        source = (f"distance to the nearest other scan's tangent plane within {radius:.4g} (the registration "
-                  f"voxel), computed for this page with metrics.crispness")
+        source = (f"distance of the nearest other scan's point within {radius:.4g} (the registration "
+                  f"voxel) from the point's tangent plane, computed for this page with metrics.crispness")
     else:
         caps = _share(sizes, max_points)
         rng = np.random.default_rng(0)

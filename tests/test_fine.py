@@ -273,6 +273,36 @@ def test_crispness_measures_the_gap_between_two_copies_of_a_plane():
     assert crispness([p, p], [n, n], far, max_distance=0.05).n_points == 0
 
 
+def test_crispness_uses_the_measured_points_normal():
+    """Each point is measured against its own tangent plane: scan 1's points, whose normals are right, see the 1 cm
+    gap exactly even where scan 0's normals are tilted by 60 degrees (and scan 0's points do not)."""
+    rng = np.random.default_rng(1)
+    p = np.c_[rng.uniform(0, 1, (4000, 2)), np.zeros(4000)]
+    up = np.tile([0.0, 0.0, 1.0], (len(p), 1))
+    tilted = np.tile([np.sin(np.pi / 3), 0.0, np.cos(np.pi / 3)], (len(p), 1))
+    P = np.tile(np.eye(4), (2, 1, 1))
+    P[1, 2, 3] = 0.01
+    c = crispness([p, p], [tilted, up], P, max_distance=0.05)
+    np.testing.assert_allclose(c.per_point[1], 0.01, rtol=1e-9)
+    assert not np.allclose(c.per_point[0], 0.01, rtol=0.05)
+
+
+def test_lazy_normals_take_the_given_neighbour_count():
+    """On a noisy plane, 20-neighbour normals are closer to the plane's than 10-neighbour ones, and LazyNormals
+    gives what local_normals gives for the same count."""
+    from scipy.spatial import cKDTree
+
+    from mdgd_pyg.metrics import LazyNormals, local_normals
+
+    rng = np.random.default_rng(2)
+    g = np.stack(np.meshgrid(np.arange(60), np.arange(60)), -1).reshape(-1, 2) * 0.01
+    pts = np.c_[g, rng.normal(0, 0.002, len(g))]
+    tree, idx = cKDTree(pts), np.arange(500, 3000, 7)
+    err = {k: np.degrees(np.arccos(np.abs(LazyNormals(tree, pts, k)[idx][:, 2]))).mean() for k in (10, 20)}
+    assert err[20] < 0.8 * err[10]
+    np.testing.assert_allclose(LazyNormals(tree, pts, 20)[idx], local_normals(tree, pts, idx, 20))
+
+
 def test_pipeline_modes(object_scene):
     """``fine="joint"`` (the default) records the stage and the crispness; ``"pairwise"`` and ``"off"`` do not run
     it. The joint stage lands the scans closer than no fine stage and about as close as the pairwise one (on this

@@ -76,6 +76,10 @@ class JointSettings:
     in 5 finest iterations the cost that plain iterations reach in 11 (docs/method.md §15.2).
     check_samples: points per scan of the independent sample that judges the result at the end (the undo test
     and the per-pair overlaps and residuals of the report; docs/method.md §15.3).
+    normal_neighbours: the nearest neighbours whose PCA gives a matched point's normal (at the level's
+    resolution). On the generated handheld room (Kinect-like depth noise) 10 left the median pair error 1.09 / 0.98
+    of the GT-ICP floor and 20 left 1.01 / 0.91; the kitchen, the bunny and the turntable moved by at most 0.03 of
+    the floor (docs/method.md §15.1).
     """
 
     distance: float = 2.0
@@ -95,6 +99,7 @@ class JointSettings:
     seed: int = 0
     anderson: int = 5
     check_samples: int = 500
+    normal_neighbours: int = 20
 
 
 def _exp_se3(xi: np.ndarray) -> np.ndarray:
@@ -182,7 +187,7 @@ class _Level:
     """One resolution: KD-trees of every scan's points and each scan's fixed query sample."""
 
     def __init__(self, pyramids: Sequence[ScanPyramid], level: int, active: np.ndarray, samples: int, seed: int,
-                 cache: dict | None = None, offset: float = 0.0, pool=None):
+                 neighbours: int, cache: dict | None = None, offset: float = 0.0, pool=None):
         from scipy.spatial import cKDTree
 
         from mdgd_pyg.metrics import LazyNormals
@@ -195,8 +200,7 @@ class _Level:
             return cKDTree(self.pts[i], balanced_tree=False, compact_nodes=False)
 
         for i, tree in zip(todo, pool.map(build, todo) if pool is not None else map(build, todo), strict=True):
-            nrm = pyramids[i].normals[level]
-            cache[i] = (tree, LazyNormals(tree, self.pts[i]) if nrm is None else nrm.astype(np.float64))
+            cache[i] = (tree, LazyNormals(tree, self.pts[i], neighbours))
         self.trees = {i: cache[i][0] for i in np.flatnonzero(active)}
         self.nrm = {i: cache[i][1] for i in np.flatnonzero(active)}
         rng = np.random.default_rng(seed + level)
@@ -536,7 +540,7 @@ def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Seq
     for level, s in enumerate(scales):
         finest = level == len(scales) - 1
         lv = _Level(pyramids, level, placed, cfg.samples_fine if finest else cfg.samples, cfg.seed,
-                    cache if finest else None, pool=pool)
+                    cfg.normal_neighbours, cache if finest else None, pool=pool)
         d, c = cfg.distance * s, cfg.kernel * s
         lam = 1e-4
         tol = cfg.tol if finest else cfg.tol_coarse
@@ -611,7 +615,8 @@ def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Seq
             P = plain
     # The finest level's objective at the global and at the refined poses, with fresh correspondences each.
     # An independent sample (another seed, the grid shifted by half a cell) judges the result.
-    lv = _Level(pyramids, len(scales) - 1, placed, cfg.check_samples, cfg.seed + 1000, cache, offset=0.5, pool=pool)
+    lv = _Level(pyramids, len(scales) - 1, placed, cfg.check_samples, cfg.seed + 1000, cfg.normal_neighbours, cache,
+                offset=0.5, pool=pool)
     d, c = cfg.distance * scales[-1], cfg.kernel * scales[-1]
 
     def final_corrs(Q):

@@ -50,8 +50,9 @@ class FineResult:
         iterations: accepted Gauss-Newton steps; rejected: steps refused because they raised the cost.
         points: ``N`` arrays ``(K_i, 3)`` float32: a uniform sample of each scan's points at the finest scale (up
             to ``JointSettings.report_points``, none for scans outside the main group), in the scan's frame.
-        residual: ``N`` arrays ``(K_i,)``: each of those points' distance to the nearest other scan's tangent
-            plane at the fine poses (``nan``: no other scan near), see :func:`mdgd_pyg.metrics.crispness`.
+        residual: ``N`` arrays ``(K_i,)``: the distance of the nearest other scan's point from each of those
+            points' tangent plane at the fine poses (``nan``: no other scan near), see
+            :func:`mdgd_pyg.metrics.crispness`.
         crispness_before, crispness_after, crispness_gt: :meth:`mdgd_pyg.metrics.Crispness.as_dict` at the
             global poses, the fine poses and the ground truth (empty unless given).
         notes: one line per scan left at its global pose or degenerate.
