@@ -1,8 +1,11 @@
 """The joint fine stage's settings on one data set, from the same global poses: median pair errors against the GT.
 
-The global stage (``register_scans(..., fine="off")``) runs once (or its poses are read back from ``--cache``);
-then :func:`mdgd_pyg.fine.stage.refine_jointly` runs once per ``--try`` with those
-:class:`~mdgd_pyg.fine.joint.JointSettings` overrides. Pairs are scored as in ``bench_fine.py`` (GT overlap ≥ 0.3);
+The pipeline (``register_scans(..., fine="joint")``) runs once, and what it hands its fine stage is kept: the
+global poses, the voxel, the groups, the placed scans and the point spacing (or the per-group resolutions), in
+``--cache`` when given (read back when the file exists). Then :func:`mdgd_pyg.fine.stage.refine_jointly` runs once
+per ``--try`` from exactly those, with those :class:`~mdgd_pyg.fine.joint.JointSettings` overrides (so the levels
+are the pipeline's; a cache without a spacing, as written before 2026-12-22, has the spacing estimated again).
+Pairs are scored as in ``bench_fine.py`` (GT overlap ≥ 0.3);
 ``--floor RE TE_MM`` divides the medians by a GT-ICP floor measured there.
 
 Run:  OMP_NUM_THREADS=1 .venv/bin/python benchmarks/fine_settings.py handheld --floor 0.267 6.90 \\
@@ -37,13 +40,47 @@ def parse_try(text: str) -> dict:
     return out
 
 
+def pipeline_fine_inputs(paths) -> dict:
+    """Run ``register_scans(paths, fine="joint")`` and keep what its fine stage was given: ``P`` (global poses),
+    ``voxel``, ``group``, ``placed``, ``spacing`` (NaN: none given) and ``res`` (rows ``group, voxel, spacing``:
+    the per-group resolutions, empty for one solve)."""
+    import mdgd_pyg.fine.stage as stage
+    from mdgd_pyg.pipeline import register_scans
+
+    seen: dict = {}
+    original = stage.refine_jointly
+
+    def capture(points, poses, voxel_size, group, placed, *args, **kw):
+        res = kw.get("resolutions") or {}
+        seen.update(P=np.array(poses), voxel=float(voxel_size), group=np.asarray(group), placed=np.asarray(placed),
+                    spacing=np.nan if kw.get("spacing") is None else float(kw["spacing"]),
+                    res=np.array([(g, v, s) for g, (v, s) in sorted(res.items())], dtype=np.float64).reshape(-1, 3))
+        raise _Captured
+
+    stage.refine_jointly = capture
+    t0 = time.perf_counter()
+    try:
+        register_scans(paths, seed=0, progress=False, fine="joint")
+    except _Captured:
+        pass
+    finally:
+        stage.refine_jointly = original
+    if not seen:
+        raise SystemExit("the pipeline did not reach its fine stage")
+    print(f"global stage {time.perf_counter() - t0:.1f} s", flush=True)
+    return seen
+
+
+class _Captured(Exception):
+    """Raised by the capturing stand-in for refine_jointly: the pipeline stops there."""
+
+
 def main(argv: list[str] | None = None) -> int:
     from bench_fine import load_dataset
     from gt_floor import pair_errors
 
     from mdgd_pyg.fine.joint import JointSettings
     from mdgd_pyg.fine.stage import refine_jointly
-    from mdgd_pyg.pipeline import register_scans
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("dataset", choices=("kitchen", "bunny", "turntable", "handheld"))
@@ -56,17 +93,18 @@ def main(argv: list[str] | None = None) -> int:
         if args.cache is not None and args.cache.exists():
             g = dict(np.load(args.cache))
         else:
-            t0 = time.perf_counter()
-            res = register_scans(d["paths"], seed=0, progress=False, fine="off")
-            g = dict(P=res.poses, voxel=res.voxel_size, placed=res.placed, group=res.component)
-            print(f"global stage {time.perf_counter() - t0:.1f} s", flush=True)
+            g = pipeline_fine_inputs(d["paths"])
             if args.cache is not None:
                 np.savez(args.cache, **g)
+        resolutions = ({int(k): (float(v), float(s)) for k, v, s in g["res"]} if g.get("res") is not None
+                       and len(g["res"]) else None)
+        spacing = float(g["spacing"]) if "spacing" in g and np.isfinite(g["spacing"]) else None
         rows = [("global (fine=off)", g["P"], None)]
         for text in args.tries:
             t0 = time.perf_counter()
             fine, _ = refine_jointly(d["scans"], g["P"], float(g["voxel"]), g["group"], g["placed"], threads=2,
-                                     settings=JointSettings(**parse_try(text)))
+                                     settings=JointSettings(**parse_try(text)), spacing=spacing,
+                                     resolutions=resolutions)
             rows.append((text or "defaults", fine.poses, time.perf_counter() - t0))
         print(f"| {args.dataset} settings | re median ° | te median mm | re / floor | te / floor | seconds |")
         print("|---|---|---|---|---|---|")

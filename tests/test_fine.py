@@ -47,7 +47,8 @@ def _run(scans, poses, voxel, **kw):
 
 def test_fine_scales_halve_down_to_the_data_spacing():
     assert fine_scales(0.04, 0.005) == (0.04, 0.02, 0.01, 0.005)
-    assert fine_scales(0.04, 0.008) == (0.04, 0.02, 0.01)  # 0.01 < 1.5 x 0.008: no extra level at the spacing
+    assert fine_scales(0.04, 0.008) == (0.04, 0.02, 0.01)  # 0.005 would be finer than the spacing
+    assert fine_scales(0.04, 0.0055) == (0.04, 0.02, 0.01)  # ends within two spacings, not at the spacing
     assert fine_scales(0.04, 0.001, levels=3) == (0.04, 0.02, 0.01)
     assert fine_scales(0.01, 0.02) == (0.01,)
     pts = np.stack(np.meshgrid(np.arange(50), np.arange(50), [0]), -1).reshape(-1, 3) * 0.01

@@ -23,13 +23,16 @@ SPACING_SAMPLE = 5000
 
 
 def fine_scales(voxel_size: float, spacing: float, levels: int = 4) -> tuple[float, ...]:
-    """``v, v/2, v/4, ...`` (at most ``levels``), the last one no finer than ``spacing`` (the data's own point
-    spacing: a finer voxel keeps every point and only costs time). ``spacing >= v`` gives ``(v,)``."""
+    """``v, v/2, v/4, ...`` (at most ``levels``) down to the last halving not finer than ``spacing`` (the data's own
+    point spacing): the finest level lies between one and two spacings. ``spacing >= v`` gives ``(v,)``.
+
+    A further level at the spacing itself (what this did until 2026-12-22 when the last halving was above 1.5
+    spacings) cost the generated handheld room 10 s of its 28.7 s stage and the turntable 6 s of 15.6 s, and left
+    the handheld room's median pair error where it was (1.01 / 0.91 of the GT-ICP floor, 1.00 / 0.93 without it;
+    the turntable 0.41 / 0.38 and 0.71 / 0.66: both below the floor, which GT-ICP measures at two spacings)."""
     out = [float(voxel_size)]
     while len(out) < levels and out[-1] / 2 >= spacing:
         out.append(out[-1] / 2)
-    if len(out) < levels and out[-1] > 1.5 * spacing:  # halving would go below the spacing: end at it
-        out.append(float(spacing))
     return tuple(out)
 
 

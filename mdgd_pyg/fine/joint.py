@@ -78,8 +78,8 @@ class JointSettings:
     and the per-pair overlaps and residuals of the report; docs/method.md §15.3).
     normal_neighbours: the nearest neighbours whose PCA gives a matched point's normal (at the level's
     resolution). On the generated handheld room (Kinect-like depth noise) 10 left the median pair error 1.09 / 0.98
-    of the GT-ICP floor and 20 left 1.01 / 0.91; the kitchen, the bunny and the turntable moved by at most 0.03 of
-    the floor (docs/method.md §15.1).
+    of the GT-ICP floor and 20 left 1.01 / 0.91 (at 1.5 spacings as the finest level: 1.06 / 1.10 and 1.00 / 0.93);
+    the kitchen, the bunny and the turntable moved by at most 0.03 of the floor (docs/method.md §15.1).
     """
 
     distance: float = 2.0
