@@ -38,11 +38,12 @@ def fine_scales(voxel_size: float, spacing: float, levels: int = 4) -> tuple[flo
 
 @dataclass(frozen=True)
 class ScanPyramid:
-    """One scan at the fine stage's resolutions: ``points[l] (K_l, 3)`` float32 in the scan's frame, coarse to
-    fine, at ``scales``; ``radius``: half the diagonal of its bounding box. No normals: the solver estimates them
-    at its sample points only (docs/method.md §15.2)."""
+    """One scan at the fine stage's resolutions: ``points[l]``, ``normals[l]`` ``(K_l, 3)`` float32 in the scan's
+    frame (unit normals, signs arbitrary; ``None`` for a large level, estimated where needed), coarse to fine, at
+    ``scales``; ``radius``: half the diagonal of its bounding box."""
 
     points: tuple[np.ndarray, ...]
+    normals: tuple[np.ndarray, ...]
     radius: float
     scales: tuple[float, ...] = ()
 
@@ -59,25 +60,43 @@ def voxel_centroids(points: np.ndarray, voxel: float) -> np.ndarray:
     return out / count[:, None]
 
 
-def pyramid_job(points: ScanSource, scales: tuple[float, ...], max_points: int, threads: int = 1) -> ScanPyramid:
+def pyramid_job(points: ScanSource, scales: tuple[float, ...], max_points: int, threads: int = 1,
+                all_normals: int | tuple[int, ...] = 40000, neighbours: int = 20) -> ScanPyramid:
     """Voxel-down-sample ``points (K, 3)`` (or the file of a :class:`~mdgd_pyg.io.sources.ScanFile`, read by the
     job) at each of ``scales``: the finest level from the points (:func:`voxel_centroids`), each coarser one from
     the next finer level (a centroid of centroids, cheaper). :func:`voxel_centroids` releases the GIL in its sort
     (Open3D's ``voxel_down_sample`` held it: the handheld room's 40 pyramids took 3.4 s with it on two threads).
     A level keeps at most ``max_points`` points: beyond it, an evenly spaced ``max_points`` of its points in
     cell-key order (lines of cells: a spread-out subset; a second, coarser voxel pass gave the same accuracy and
-    cost 0.09 s more per room fragment). ``threads``: the NumPy threads the job may use."""
+    cost 0.09 s more per room fragment).
+
+    Normals (PCA of the ``neighbours`` nearest points, Open3D) of every point of the levels with at most
+    ``all_normals`` points (one number, or one per level, coarse to fine): there a good share of the points
+    receives a correspondence, and Open3D's estimate took 0.13 s of CPU for 37 k bunny points against 0.42 s for a
+    NumPy PCA of the same neighbours. Larger levels get ``None``: their normals are estimated where
+    correspondences land (:class:`mdgd_pyg.metrics.LazyNormals`, the same PCA). The stage passes 40 times the
+    level's sample size (docs/method.md §15.1)."""
+    import open3d as o3d
+
     from mdgd_pyg.frontend.jobs import limit_threads
 
     pts = load_points(points)
-    out = []
+    out, nrm = [], []
+    limits = (all_normals,) * len(scales) if isinstance(all_normals, int) else tuple(all_normals)
     with limit_threads(threads):
         level = pts
-        for s in reversed(scales):  # fine to coarse
+        for s, limit in zip(reversed(scales), reversed(limits), strict=True):  # fine to coarse
             level = voxel_centroids(level, s)
             k = len(level)
             if k > max_points:
                 level = level[(np.arange(max_points) * (k / max_points)).astype(np.int64)]
             out.append(level.astype(np.float32))
+            if len(level) <= limit:
+                down = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(level))
+                down.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(neighbours))
+                nrm.append(np.asarray(down.normals, dtype=np.float32))
+            else:
+                nrm.append(None)
     lo, hi = column_bounds(pts)
-    return ScanPyramid(tuple(out[::-1]), float(np.linalg.norm(hi - lo) / 2), tuple(float(s) for s in scales))
+    return ScanPyramid(tuple(out[::-1]), tuple(nrm[::-1]), float(np.linalg.norm(hi - lo) / 2),
+                       tuple(float(s) for s in scales))

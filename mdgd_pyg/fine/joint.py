@@ -200,7 +200,8 @@ class _Level:
             return cKDTree(self.pts[i], balanced_tree=False, compact_nodes=False)
 
         for i, tree in zip(todo, pool.map(build, todo) if pool is not None else map(build, todo), strict=True):
-            cache[i] = (tree, LazyNormals(tree, self.pts[i], neighbours))
+            nrm = pyramids[i].normals[level]
+            cache[i] = (tree, LazyNormals(tree, self.pts[i], neighbours) if nrm is None else nrm.astype(np.float64))
         self.trees = {i: cache[i][0] for i in np.flatnonzero(active)}
         self.nrm = {i: cache[i][1] for i in np.flatnonzero(active)}
         rng = np.random.default_rng(seed + level)

@@ -21,6 +21,7 @@ __all__ = ["MAX_POINTS", "gauge_roots", "FineClouds", "refine_jointly", "group_j
            "measure_crispness", "fine_registration"]
 
 MAX_POINTS = 100000  # points per scan and level (thinned evenly beyond it): a 3 x 3 m fragment at 1.4 cm
+NORMALS_PER_SAMPLE = 40  # a level of at most this many points per sample point gets all its normals up front
 
 
 def gauge_roots(poses: np.ndarray, group: np.ndarray, placed: np.ndarray) -> list[int]:
@@ -70,7 +71,8 @@ def refine_jointly(points: Sequence[ScanSource], poses: np.ndarray, voxel_size: 
         probe = probe[np.linspace(0, len(probe) - 1, min(3, len(probe))).round().astype(int)]
         spacing = float(np.median([point_spacing(load_points(points[i]), SPACING_SAMPLE, cfg.seed) for i in probe]))
     scales = fine_scales(voxel_size, spacing, levels)
-    pyramids = _pyramids(points, scales, threads, executor, progress)
+    normals = _level_normals(scales, cfg)
+    pyramids = _pyramids(points, scales, threads, normals, cfg.normal_neighbours, executor, progress)
     roots = gauge_roots(poses, group, placed)
     cache: dict = {}  # the finest level's trees and normals, for the crispness too
     res = joint_refine(pyramids, poses, scales, group, placed, roots, names, graph_pairs, cfg, cache,
@@ -78,14 +80,25 @@ def refine_jointly(points: Sequence[ScanSource], poses: np.ndarray, voxel_size: 
     return res, FineClouds([p.points[-1].astype(np.float64) for p in pyramids], cache)
 
 
-def _pyramids(points: Sequence[ScanSource], scales: tuple[float, ...], threads: int, executor: Any = None,
-              progress: bool = False) -> list:
-    """:func:`~mdgd_pyg.fine.clouds.pyramid_job` of each scan: on the ``executor``, else ``threads`` at once on
-    threads here (reading, the voxel sort and its bincounts release the GIL)."""
+def _pyramids(points: Sequence[ScanSource], scales: tuple[float, ...], threads: int, normals: tuple[int, ...],
+              neighbours: int, executor: Any = None, progress: bool = False) -> list:
+    """:func:`~mdgd_pyg.fine.clouds.pyramid_job` of each scan: on the ``executor`` (``threads`` each), else
+    ``threads`` at once on threads here, with ``threads`` Open3D threads each. Reading, the voxel sort and its
+    bincounts release the GIL (0.50 -> 0.34 s for the six kitchen fragments on two cores, a one-off timing); Open3D's
+    normal estimation holds it, so there every core serves one job at a time: the 36 turntable views' pyramids took
+    1.5 s instead of 2.3 s with one Open3D thread per job (the kitchen's 0.32 s instead of 0.34-0.38 s; the same
+    clouds and normals, which do not depend on the thread count)."""
     from mdgd_pyg.frontend.stages import map_jobs, thread_split
 
     pool, _ = thread_split(threads, executor)
-    return map_jobs(pyramid_job, [(p, scales, MAX_POINTS) for p in points], executor, progress, "fine", pool)
+    return map_jobs(pyramid_job, [(p, scales, MAX_POINTS, threads, normals, neighbours) for p in points], executor,
+                    progress, "fine", pool, threads)
+
+
+def _level_normals(scales: tuple[float, ...], settings: JointSettings) -> tuple[int, ...]:
+    """Per level, the size up to which :func:`pyramid_job` estimates every normal (40 per sample point)."""
+    return tuple(NORMALS_PER_SAMPLE * (settings.samples_fine if k == len(scales) - 1 else settings.samples)
+                 for k in range(len(scales)))
 
 
 def _solve_group(pyramids: Sequence, poses: np.ndarray, scales: tuple[float, ...], names: Sequence[str],
@@ -105,7 +118,7 @@ def group_job(sources: Sequence[ScanSource], poses: np.ndarray, scales: tuple[fl
     ``scales`` and their :func:`~mdgd_pyg.fine.joint.joint_refine` from ``poses (M, 4, 4)``, held at the scan the
     synchroniser put at the identity. Returns ``(FineResult of the M scans, FineClouds or None)``: the finest clouds
     and KD-trees only with ``keep_clouds`` (the main group's, for the crispness)."""
-    pyramids = _pyramids(sources, scales, threads)
+    pyramids = _pyramids(sources, scales, threads, _level_normals(scales, settings), settings.normal_neighbours)
     return _solve_group(pyramids, poses, scales, names, graph_pairs, settings, solve_threads, keep_clouds)
 
 
@@ -150,7 +163,8 @@ def refine_groups(points: Sequence[ScanSource], poses: np.ndarray, resolutions: 
             release_memory()  # the group's pyramids and trees
     else:
         src, P, sc, nm, pairs_main, *_ = job(main, False)
-        pyramids = _pyramids(src, sc, threads, executor, progress)
+        pyramids = _pyramids(src, sc, threads, _level_normals(sc, settings), settings.normal_neighbours, executor,
+                             progress)
         failed: list[BaseException] = []
 
         def run_others() -> None:

@@ -74,13 +74,14 @@ def thread_split(threads: int, executor: Any = None) -> tuple[int, int]:
 
 
 def map_jobs(fn: Callable, items: Sequence[tuple], executor: Any = None, progress: bool = False,
-             desc: str = "", threads: int = 1) -> list:
+             desc: str = "", threads: int = 1, inner_threads: int = 1) -> list:
     """``[fn(*item) for item in items]``, in order (:func:`release_memory` every ``TRIM_EVERY`` jobs and at the
     end); on ``executor.map`` when one is given. Without one, ``threads > 1`` runs the jobs on that many threads of
-    this process, with one torch and one Open3D thread for the whole map (set here, once: the jobs' own
-    :func:`~mdgd_pyg.frontend.jobs.limit_threads` then changes nothing, so no thread toggles a process-wide
-    setting under another). Only for jobs that spend most of their time outside the GIL and whose items ask for one
-    thread each (docs/architecture.md, "Threads": reading, matching, RANSAC + ICP, pyramids; not FPFH)."""
+    this process, with ``inner_threads`` torch and Open3D threads for the whole map (set here, once: the jobs' own
+    :func:`~mdgd_pyg.frontend.jobs.limit_threads`, given the same count, then changes nothing, so no thread toggles
+    a process-wide setting under another). Only for jobs that spend most of their time outside the GIL and whose
+    items ask for ``inner_threads`` each (docs/architecture.md, "Threads": reading, matching, RANSAC + ICP with one;
+    pyramids with every core, for Open3D's normals, which hold the GIL; not FPFH)."""
     if executor is None:
         from contextlib import ExitStack
 
@@ -90,7 +91,7 @@ def map_jobs(fn: Callable, items: Sequence[tuple], executor: Any = None, progres
 
                 from mdgd_pyg.frontend.jobs import limit_threads
 
-                stack.enter_context(limit_threads(1))
+                stack.enter_context(limit_threads(inner_threads))
                 pool = stack.enter_context(ThreadPoolExecutor(min(threads, len(items))))
                 results: Iterable = pool.map(fn, *zip(*items, strict=True))
             else:
