@@ -210,7 +210,6 @@ class _Level:
         bounds = [column_bounds(p) if len(p) else (np.zeros(3), np.zeros(3)) for p in self.pts]
         self.lo = np.array([b[0] for b in bounds])
         self.hi = np.array([b[1] for b in bounds])
-        self.mean = [p.points[level].mean(0) for p in pyramids]  # each scan's centre, for the degenerate test
 
     def world_boxes(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         corners = np.stack([np.where(np.array(m)[None, :], self.hi, self.lo) for m in np.ndindex(2, 2, 2)], 1)
@@ -540,6 +539,7 @@ def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Seq
     accepted = rejected = 0
     for level, s in enumerate(scales):
         finest = level == len(scales) - 1
+        centres = means if finest else [p.points[level].mean(0) for p in pyramids]  # for the degenerate test
         lv = _Level(pyramids, level, placed, cfg.samples_fine if finest else cfg.samples, cfg.seed,
                     cfg.normal_neighbours, cache if finest else None, pool=pool)
         d, c = cfg.distance * s, cfg.kernel * s
@@ -584,7 +584,7 @@ def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Seq
             for inner in range(cfg.inner_steps):  # Gauss-Newton steps on these correspondences
                 H, g, cost = _normal_equations(stack, P, n, c)
                 for k in np.flatnonzero(free):
-                    centre_k = P[k, :3, :3] @ lv.mean[k] + P[k, :3, 3]
+                    centre_k = P[k, :3, :3] @ centres[k] + P[k, :3, 3]
                     prior, axes = _degenerate_prior(H.diag[k], centre_k, pyramids[k].radius, cfg.degenerate)
                     if prior is not None:
                         H.diag[k] += prior
