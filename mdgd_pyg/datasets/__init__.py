@@ -1,4 +1,5 @@
-"""Dataset ground truth: the 3DMatch / 3DLoMatch benchmark logs, the kitchen fragments, the Stanford Bunny."""
+"""Dataset ground truth: the 3DMatch / 3DLoMatch benchmark logs, the kitchen fragments (0-5 and 0-19), the Stanford
+Bunny, the BALM outdoor LiDAR sequence."""
 
 from mdgd_pyg.datasets.threedmatch import (
     BENCHMARKS,
@@ -6,11 +7,15 @@ from mdgd_pyg.datasets.threedmatch import (
     BunnyScans,
     DataNotFoundError,
     KitchenFragments,
+    KitchenScene,
+    LidarSequence,
     default_data_root,
     list_benchmark_scenes,
     load_benchmark_scene,
     load_bunny,
     load_kitchen_fragments,
+    load_kitchen_scene,
+    load_lidar_sequence,
     poses_from_pairs,
 )
 
@@ -26,4 +31,8 @@ __all__ = [
     "load_kitchen_fragments",
     "BunnyScans",
     "load_bunny",
+    "KitchenScene",
+    "load_kitchen_scene",
+    "LidarSequence",
+    "load_lidar_sequence",
 ]

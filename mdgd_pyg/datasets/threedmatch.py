@@ -39,6 +39,10 @@ __all__ = [
     "load_kitchen_fragments",
     "BunnyScans",
     "load_bunny",
+    "KitchenScene",
+    "load_kitchen_scene",
+    "LidarSequence",
+    "load_lidar_sequence",
 ]
 
 BENCHMARKS = ("3DMatch", "3DLoMatch")
@@ -258,3 +262,129 @@ def load_bunny(root: str | Path | None = None) -> BunnyScans:
         if not p.is_file():
             raise DataNotFoundError(f"{p}: listed in bun.conf but missing")
     return BunnyScans(paths, np.stack(list(conf.values())), [p.stem for p in paths])
+
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The first 20 kitchen fragments and the BALM LiDAR sequence
+# ---------------------------------------------------------------------------------------------------------
+KITCHEN_SCENE = "7-scenes-redkitchen"
+
+
+class KitchenScene(NamedTuple):
+    """3DMatch ``7-scenes-redkitchen`` fragments ``0 .. n-1`` (at most 20 are on disk).
+
+    ``paths`` (``n`` PLYs), ``names`` (``cloud_bin_k``), ``gt_poses (n, 4, 4)`` scan->world with ``P_0 = I``,
+    ``gt_overlap (n, n)`` (symmetric, zero diagonal, from ``gt_overlap.log``), and ``logs`` / ``infos``:
+    ``{"3DMatch": PairLog, "3DLoMatch": PairLog}`` of ``gt.log`` / ``gt.info`` restricted to the pairs among the
+    ``n`` fragments (``num_fragments = n``), in file order."""
+
+    paths: list[Path]
+    names: list[str]
+    gt_poses: np.ndarray
+    gt_overlap: np.ndarray
+    logs: dict[str, PairLog]
+    infos: dict[str, PairLog]
+
+
+def _kitchen_fused_poses(path: Path) -> dict[int, np.ndarray]:
+    """``poses.txt`` of the fused fragments: blocks of a line ``k`` then the 4x4 fragment->world pose."""
+    lines = [ln.split() for ln in path.read_text().splitlines() if ln.strip()]
+    if len(lines) % 5:
+        raise FormatError(f"{path}: {len(lines)} non-empty lines is not a multiple of 5 (k + 4x4 blocks)")
+    out = {}
+    try:
+        for b in range(0, len(lines), 5):
+            out[int(lines[b][0])] = np.array([[float(v) for v in ln] for ln in lines[b + 1 : b + 5]])
+    except ValueError as err:
+        raise FormatError(f"{path}: block at line {b + 1} is not 'k' + a 4x4 matrix: {err}") from err
+    return out
+
+
+def load_kitchen_scene(root: str | Path | None = None, n: int = 20) -> KitchenScene:
+    """The first ``n`` (<= 20) fragments of the kitchen with the benchmark's GT.
+
+    ``root`` is the shared data folder holding ``3dmatch_redkitchen_frag0-5`` (fragments 0-5 in ``PointCloud/``),
+    ``3dmatch_redkitchen_frag6-19_fused`` and ``3dmatch_benchmark_gt`` (default :func:`default_data_root`).
+    The poses are the whole scene's (:func:`load_benchmark_scene`, spanning tree of both logs from fragment 0)
+    restricted to the first ``n``; the fused fragments' own ``poses.txt`` is checked against them (relative poses
+    within 0.01 deg / 1 mm, else :class:`~mdgd_pyg.errors.FormatError`).
+    """
+    if not 2 <= n <= 20:
+        raise ValueError(f"n must be in 2..20 (the fragments on disk), got {n}")
+    base = default_data_root() if root is None else Path(root)
+    first = _folder(base / "3dmatch_redkitchen_frag0-5", "3dmatch_redkitchen_frag0-5")
+    paths = [first / "PointCloud" / f"cloud_bin_{k}.ply" for k in range(min(n, 6))]
+    fused = None
+    if n > 6:
+        fused = _folder(base / "3dmatch_redkitchen_frag6-19_fused", "3dmatch_redkitchen_frag6-19_fused")
+        paths += [fused / f"cloud_bin_{k}.ply" for k in range(6, n)]
+    for p in paths:
+        if not p.is_file():
+            raise DataNotFoundError(f"{p}: missing kitchen fragment")
+    scene = load_benchmark_scene(base / "3dmatch_benchmark_gt", KITCHEN_SCENE)
+    poses = scene.gt_poses[:n].copy()
+    if fused is not None:
+        world = _kitchen_fused_poses(fused / "poses.txt")
+        ks = [k for k in range(6, n) if k in world]
+        if len(ks) != n - 6:
+            raise FormatError(f"{fused / 'poses.txt'}: lacks fragments {sorted(set(range(6, n)) - set(ks))}")
+        W = np.stack([world[k] for k in ks])
+        ii, jj = np.triu_indices(len(ks), k=1)
+        T_txt, T_log = relative_pose(W[ii], W[jj]), relative_pose(poses[ks][ii], poses[ks][jj])
+        rot = np.degrees(geodesic_angle(T_txt[:, :3, :3], T_log[:, :3, :3])).max(initial=0.0)
+        trans = np.linalg.norm(T_txt[:, :3, 3] - T_log[:, :3, 3], axis=-1).max(initial=0.0)
+        if rot > 0.01 or trans > 1e-3:
+            raise FormatError(
+                f"{fused / 'poses.txt'} disagrees with the benchmark logs by {rot:.3g} deg / {trans:.3g} m"
+            )
+    logs, infos = {}, {}
+    for b in BENCHMARKS:
+        keep = [k for k in scene.logs[b].pairs() if max(k) < n]
+        logs[b] = PairLog({k: scene.logs[b].matrices[k] for k in keep}, n)
+        infos[b] = PairLog({k: scene.infos[b].matrices[k] for k in keep if k in scene.infos[b].matrices}, n)
+    overlap = scene.gt_overlap[:n, :n].copy()
+    lo = base / "3dmatch_benchmark_gt" / "3DLoMatch" / KITCHEN_SCENE / "gt_overlap.log"
+    if lo.is_file():  # the two benchmark folders ship the same file; take the larger value should they differ
+        overlap = np.maximum(overlap, _overlap_matrix(lo, scene.num_fragments)[:n, :n])
+    return KitchenScene(paths, [p.stem for p in paths], poses, overlap, logs, infos)
+
+
+class LidarSequence(NamedTuple):
+    """The BALM outdoor LiDAR scans: ``paths`` (``fullK.pcd`` in increasing ``K``), ``names`` (``fullK``),
+    ``gt_poses (N, 4, 4)`` scan->world (LiDAR odometry, ``p_world = R p + t``), ``timestamps (N,)`` seconds."""
+
+    paths: list[Path]
+    names: list[str]
+    gt_poses: np.ndarray
+    timestamps: np.ndarray
+
+
+def _balm_poses(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """``alidarPose.csv``: blocks of 4 comma-separated rows per scan, the last ``0, 0, 0, timestamp``."""
+    rows = [[float(v) for v in ln.replace(",", " ").split()] for ln in path.read_text().splitlines() if ln.strip()]
+    if len(rows) % 4 or any(len(r) != 4 for r in rows):
+        raise FormatError(f"{path}: expected blocks of 4 rows of 4 values, got {len(rows)} rows")
+    M = np.array(rows).reshape(-1, 4, 4)
+    stamps = M[:, 3, 3].copy()
+    if np.abs(M[:, 3, :3]).max(initial=0.0) > 0:
+        raise FormatError(f"{path}: a block's last row is not '0, 0, 0, timestamp'")
+    M[:, 3, 3] = 1.0
+    return M, stamps
+
+
+def load_lidar_sequence(root: str | Path | None = None) -> LidarSequence:
+    """The scans of ``balm_lidar_scans0-88`` and their poses: scan ``fullK.pcd`` has block ``K`` of
+    ``alidarPose.csv`` (``root``: that folder, default under :func:`default_data_root`)."""
+    base = _folder(root, "balm_lidar_scans0-88")
+    found = sorted((int(p.stem[4:]), p) for p in base.glob("full*.pcd") if p.stem[4:].isdigit())
+    if not found:
+        raise DataNotFoundError(f"{base}: no fullK.pcd scans")
+    csv = base / "alidarPose.csv"
+    if not csv.is_file():
+        raise DataNotFoundError(f"{csv}: missing pose file")
+    blocks, stamps = _balm_poses(csv)
+    ks = [k for k, _ in found]
+    if ks[-1] >= len(blocks):
+        raise FormatError(f"{csv}: {len(blocks)} pose blocks, but there is a scan full{ks[-1]}.pcd")
+    return LidarSequence([p for _, p in found], [p.stem for _, p in found], blocks[ks], stamps[ks])
