@@ -51,9 +51,12 @@ A run that raises gets a row with its error and the suite goes on. ``--floor`` a
 (``gt_floor.gt_icp_floor``: point-to-plane ICP of every pair of GT overlap >= 0.3 started at the GT, at twice the
 data's point spacing): how far the best geometric alignment sits from the GT.
 
-Run (from the repository root; every set, subset and method, a few hours on 2 cores):
+Run (from the repository root; every set, subset and method; ``--out`` overwrites its file, so write a new one and
+copy the table into benchmarks/results/real.md):
 
-    .venv/bin/python benchmarks/bench_real.py --out benchmarks/results/real_suite.md --json /tmp/real.json
+    .venv/bin/python benchmarks/bench_real.py --out /tmp/real_suite.md --json /tmp/real_suite.json
+
+With ``--floor``, set ``OMP_NUM_THREADS=1`` (Open3D's ICP is reproducible with one thread only).
 
 Pieces:  ``--sets kitchen6 bunny --subsets none --methods default open3d``; ``--subsets every|rand|all|none``;
 ``--sets lidar --only lidar/every6 lidar/rand2`` (named subsets only).
