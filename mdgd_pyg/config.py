@@ -10,12 +10,16 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
-__all__ = ["PipelineConfig", "GRAPH_MODES", "FINE_MODES", "MIN_INLIERS", "MIN_POINTS", "AUTO_ALL_PAIRS"]
+__all__ = ["PipelineConfig", "GRAPH_MODES", "FINE_MODES", "MIN_INLIERS", "MIN_POINTS", "AUTO_ALL_PAIRS",
+           "FREE_SPACE_TRUST", "FREE_SPACE_FLOOR", "FREE_SPACE_SPREAD"]
 
 GRAPH_MODES = ("sparse", "full", "pruned")
 FINE_MODES = ("off", "pairwise", "joint")
 MIN_INLIERS = 10  # RANSAC reports success from 3 inliers; chance alignments of FPFH matches reach ~5-8
 MIN_POINTS = 10  # fewer points cannot give normals, FPFH or a pose
+#: free_space="auto": the test is trusted when the strong pairs' 90th-percentile violation is at most this; the
+#: threshold is then max(FREE_SPACE_FLOOR, FREE_SPACE_SPREAD * that percentile) (docs/method.md §17.1)
+FREE_SPACE_TRUST, FREE_SPACE_FLOOR, FREE_SPACE_SPREAD = 0.05, 0.05, 3.0
 AUTO_ALL_PAIRS = 60  # candidates="auto": every pair is matched up to this many scans, grown candidates above
 
 
@@ -42,10 +46,15 @@ class PipelineConfig:
         min_inliers: a registered pair enters the pose graph only with at least this many RANSAC inliers.
         free_space: a registered pair whose pose puts more than this fraction of one scan's points in the space the
             other scan's sensor saw through (:mod:`mdgd_pyg.frontend.visibility`, docs/method.md §17) is left out
-            of the pose graph ("free-space conflict"); 0 (default): off, and not measured (10-20 ms a pair). It needs
-            scans in sensor coordinates (``viewpoints``): on RGB-D fragments it rejected look-alike rooms joined
-            at a corner (0.05 kept 660 of 662 right pairs and rejected 125 of 132 cross-room ones on a generated
-            floor), but where the frame's origin is not the sensor (the Stanford bunny) right pairs reach 0.39.
+            of the pose graph ("free-space conflict"). ``"auto"`` (default): measured on every registered pair
+            (10-40 ms a pair) and calibrated on the data: the test is on only when the strong pairs (at least
+            ``LINK_STRONG * min_inliers`` inliers, nearly always right) agree with their scans' origins as
+            viewpoints (90th percentile of their violations at most ``FREE_SPACE_TRUST``), with the threshold
+            ``max(FREE_SPACE_FLOOR, FREE_SPACE_SPREAD * that percentile)``; a weak pair that joins two groups and
+            passes the test then counts as verified (§19). On the real kitchen, the outdoor LiDAR half and the
+            turntable it turns on (right pairs' 90th percentile 0.034, 0.026, 0.003); on the Stanford bunny, whose
+            origin is not the scanner (0.27), it stays off. A number ``F > 0``: always on at ``F``; 0: off, and
+            not measured.
         bridge: sparse graph only: when the registered pairs leave the scans in several groups, also try the
             best-scoring pairs between groups (at most ``k_eff`` per group and round).
         fine: the last stage, from the synchronised poses: ``"joint"`` (default; every overlapping pair, not only
@@ -98,7 +107,7 @@ class PipelineConfig:
     on_bad_input: str = "skip"
     icp: bool = True
     min_inliers: int = MIN_INLIERS
-    free_space: float = 0.0
+    free_space: float | str = "auto"
     bridge: bool = True
     fine: str = "joint"
     refine: int = 1
@@ -128,8 +137,8 @@ class PipelineConfig:
         if not (self.candidates in ("all", "auto", "grow") or (isinstance(self.candidates, int)
                                                                  and self.candidates >= 1)):
             raise ValueError(f"candidates must be 'all', 'auto', 'grow' or a positive int, got {self.candidates!r}")
-        if not 0.0 <= self.free_space <= 1.0:
-            raise ValueError(f"free_space must be a fraction in [0, 1] (0: off), got {self.free_space}")
+        if self.free_space != "auto" and (isinstance(self.free_space, str) or not 0.0 <= self.free_space <= 1.0):
+            raise ValueError(f"free_space must be 'auto' or a fraction in [0, 1] (0: off), got {self.free_space!r}")
         if self.sequential < 0:
             raise ValueError(f"sequential must be >= 0 scans (0: off), got {self.sequential}")
         if self.screen < 0:
@@ -144,6 +153,10 @@ class PipelineConfig:
         if unknown:
             raise TypeError(f"unknown pipeline setting(s): {', '.join(sorted(unknown))}")
         return replace(self, **changes)
+
+    def measures_free_space(self) -> bool:
+        """Whether registered pairs get their free-space violation measured (``"auto"`` or a threshold)."""
+        return self.free_space == "auto" or self.free_space > 0
 
     def job_threads(self, executor: Any = None) -> int:
         """Threads of each job whose result does not depend on them (features; without an executor also how many

@@ -108,6 +108,7 @@ def _report_dict(result) -> dict:
         "config": result.config.as_dict() if result.config is not None else None,
         "cache_dir": result.cache_dir,
         **({"quality": result.quality} if getattr(result, "quality", None) else {}),
+        **({"free_space": result.free_space} if getattr(result, "free_space", None) else {}),
         **({"fine": result.fine.summary()} if getattr(result, "fine", None) is not None else {}),
     }
 

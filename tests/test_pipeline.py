@@ -304,17 +304,19 @@ def test_register_scans_is_exported_at_the_top_level():
 
 
 @pytest.mark.slow
-def test_two_unrelated_objects_in_one_call_stay_apart():
+@pytest.mark.parametrize("free_space, flag", [(0.0, "unverified link"), ("auto", "free-space conflict")])
+def test_two_unrelated_objects_in_one_call_stay_apart(free_space, flag):
     """Generated objects 101 and 103 (10 scans each) in one call: four chance alignments between them (10-20
-    inliers, as many as the weakest right pairs) joined them into one frame before verify_links (2026-12-18)."""
+    inliers, as many as the weakest right pairs) joined them into one frame before verify_links (2026-12-18).
+    Without the free-space test verify_links leaves them out; with it (``"auto"``, on for these sensor-frame scans)
+    the test itself rejects every one of them (violations 0.09-0.36)."""
     from mdgd_pyg.synth import generate_scene
 
     sets = [generate_scene("object", s, n_scans=10) for s in (101, 103)]
-    with pytest.warns(UserWarning, match="weak pair"):
-        r = register_scans([x for s in sets for x in s.scans], progress=False, fine="off")
+    r = register_scans([x for s in sets for x in s.scans], progress=False, fine="off", free_space=free_space)
     which = np.repeat([0, 1], 10)
     assert not any(which[p.i] != which[p.j] for p in r.pairs if p.flag == "")
-    assert any(p.flag == "unverified link" for p in r.pairs)
+    assert any(p.flag == flag and which[p.i] != which[p.j] for p in r.pairs)
     assert r.placed.all() and len(np.unique(r.component)) == 2
     for k, s in enumerate(sets):  # each object still registered within itself (fine="off": about a degree)
         re, _ = relative_errors(r.poses[which == k], s.gt_poses)

@@ -87,7 +87,50 @@ def test_the_stage_measures_only_when_the_test_is_on(room):
     pts, _, v = room
     feats = [compute_features(pts[k], v, 2000, viewpoint=np.zeros(3)) for k in (0, 1)]
     matches = {(0, 1): mutual_nn(feats[0].descriptors, feats[1].descriptors)}
-    off = register_scene_pairs(feats, matches, [(0, 1)], v, PipelineConfig(progress=False))
+    off = register_scene_pairs(feats, matches, [(0, 1)], v, PipelineConfig(progress=False, free_space=0.0))
     on = register_scene_pairs(feats, matches, [(0, 1)], v, PipelineConfig(progress=False, free_space=0.05))
+    auto = register_scene_pairs(feats, matches, [(0, 1)], v, PipelineConfig(progress=False))
     assert off[(0, 1)].free_space is None and on[(0, 1)].free_space is not None
+    assert auto[(0, 1)].free_space == on[(0, 1)].free_space
     np.testing.assert_array_equal(off[(0, 1)].T, on[(0, 1)].T)
+
+
+def _reg(n_inliers: int, violation: float | None):
+    from mdgd_pyg.frontend.jobs import PairRegistration
+
+    return PairRegistration(np.eye(4), 0.5, 0.1, n_inliers, True, free_space=violation)
+
+
+def test_auto_free_space_turns_on_only_where_the_strong_pairs_agree_with_the_viewpoints():
+    from mdgd_pyg.config import FREE_SPACE_FLOOR, FREE_SPACE_SPREAD, PipelineConfig
+    from mdgd_pyg.pipeline.stages import FREE_SPACE_MIN_STRONG, calibrate_free_space
+
+    config = PipelineConfig()
+    laser = {(0, k): _reg(100, 0.01 + 0.002 * k) for k in range(1, 11)}  # strong pairs, q90 ~0.03
+    laser[(1, 2)] = _reg(12, 0.30)  # a weak wrong pair does not enter the calibration
+    cal = calibrate_free_space(laser, config)
+    q90 = float(np.quantile([0.01 + 0.002 * k for k in range(1, 11)], 0.9))
+    assert cal.n_strong == 10 and cal.q90 == pytest.approx(q90)
+    assert cal.threshold == pytest.approx(max(FREE_SPACE_FLOOR, FREE_SPACE_SPREAD * q90)) and "on at" in cal.note()
+    obj = {(0, k): _reg(100, 0.05 * k) for k in range(1, 11)}  # an object's frame: right pairs violate a lot
+    assert calibrate_free_space(obj, config).threshold == 0.0
+    few = dict(list(laser.items())[: FREE_SPACE_MIN_STRONG - 1])
+    assert calibrate_free_space(few, config).threshold == 0.0 and "too few" in calibrate_free_space(few, config).note()
+    assert calibrate_free_space(obj, config.replace(free_space=0.2)).threshold == 0.2  # a number is kept
+
+
+def test_a_weak_link_that_passes_the_free_space_test_joins_two_groups():
+    from mdgd_pyg.config import PipelineConfig
+    from mdgd_pyg.pipeline.stages import RegisteredPairs, verify_links
+
+    strong = [(0, 1), (1, 2), (3, 4), (4, 5)]  # two groups of three
+    regs = {p: _reg(100, 0.01) for p in strong}
+    regs[(2, 3)] = _reg(15, 0.03)  # the one weak link between them, measured and clean
+    flags = dict.fromkeys(regs, "")
+    pairs = RegisteredPairs(regs, flags)
+    on = verify_links(6, pairs, list(regs), PipelineConfig(free_space=0.05), 0.1)
+    off = verify_links(6, pairs, list(regs), PipelineConfig(free_space=0.0), 0.1)
+    assert on.flags[(2, 3)] == "" and off.flags[(2, 3)] == "unverified link"
+    regs[(2, 3)] = _reg(15, 0.0)  # 0: too little shared view to judge, no evidence
+    assert verify_links(6, RegisteredPairs(regs, flags), list(regs), PipelineConfig(free_space=0.05),
+                        0.1).flags[(2, 3)] == "unverified link"

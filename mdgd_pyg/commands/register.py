@@ -48,6 +48,19 @@ def candidates_arg(value: str) -> int | str:
     return m
 
 
+def _free_space(value: str) -> float | str:
+    """``--free-space``: ``auto`` or a fraction in [0, 1]."""
+    if value == "auto":
+        return value
+    try:
+        f = float(value)
+    except ValueError:
+        f = -1.0
+    if not 0.0 <= f <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected 'auto' or a fraction in [0, 1], got {value!r}")
+    return f
+
+
 def add_common_options(p: argparse.ArgumentParser) -> None:
     """Options shared by ``register`` and ``demo``. Imports nothing heavy (see :data:`GRAPH_CHOICES`)."""
     p.add_argument("--out", type=Path, help="output folder (created)")
@@ -83,11 +96,12 @@ def add_common_options(p: argparse.ArgumentParser) -> None:
                    help="orient normals toward each scan's origin, where the sensor sits for scans in sensor "
                         "coordinates (default on; --no-orient-normals leaves their signs arbitrary, e.g. for "
                         "clouds whose origin is not a viewpoint)")
-    p.add_argument("--free-space", type=float, default=0.0, metavar="F",
-                   help="leave out a registered pair that puts more than this fraction of one scan's points in "
-                        "space the other scan's sensor saw as empty (look-alike places joined wrongly), e.g. 0.05 "
-                        "for RGB-D fragments or laser scans in sensor coordinates; needs --orient-normals' "
-                        "viewpoints at the scans' origins (default 0: off)")
+    p.add_argument("--free-space", type=_free_space, default="auto", metavar="auto|F",
+                   help="leave out a registered pair that puts more than the fraction F of one scan's points in "
+                        "space the other scan's sensor saw as empty (look-alike places, a block slid along a "
+                        "street); auto (default): on where the strong pairs show the scans' origins are their "
+                        "viewpoints (laser scans, RGB-D fragments), with a threshold from them, off elsewhere; "
+                        "0: off")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--no-figure", action="store_true", help="do not draw overview.png")
     p.add_argument("--no-html", action="store_true", help="do not write report.html (the interactive page)")
@@ -150,7 +164,7 @@ def run_pipeline(inputs, args, command: str, **kwargs):
             result = register_scans(
                 inputs, voxel_size=args.voxel_size, max_keypoints=args.max_keypoints, k=args.k, graph=args.graph,
                 sync=args.sync, overlap=args.overlap, seed=args.seed, progress=not args.quiet, fine=args.fine,
-                candidates=getattr(args, "candidates", "auto"), free_space=getattr(args, "free_space", 0.0),
+                candidates=getattr(args, "candidates", "auto"), free_space=getattr(args, "free_space", "auto"),
                 viewpoints="origin" if args.orient_normals else None, executor=executor,
                 cache=getattr(args, "cache_dir", None), **kwargs,
             )  # fmt: skip
@@ -183,6 +197,8 @@ def print_summary(result, files, out: Path) -> None:
         gt = result.quality.get("crispness_gt")
         print(f"crispness (point-to-plane between overlapping scans): median {crisp['median']:.3g}, "
               f"90% {crisp['p90']:.3g} units" + (f" (ground truth: {gt['median']:.3g}, {gt['p90']:.3g})" if gt else ""))
+    if result.free_space.get("note"):
+        print(result.free_space["note"])
     if result.unplaced():
         print(f"not placed: {', '.join(result.unplaced())}")
     print(f"outputs in {out}/: {', '.join(sorted(files))}")

@@ -325,7 +325,7 @@ def register_scene_pairs(features: Sequence[ScanFeatures], matches: dict[Pair, M
                 residual_range)
     from mdgd_pyg.frontend import pairwise
 
-    free = config.free_space > 0  # measured only when it is used (10-20 ms a pair)
+    free = config.measures_free_space()  # measured only when it is used (10-40 ms a pair)
     # no ICP on a RANSAC pose that cannot reach the graph (pairwise.ICP_GATE)
     gate = math.ceil(pairwise.ICP_GATE * config.min_inliers) if config.icp else 0
     items = [(features[i], features[j], matches[(i, j)], *settings, config.threads, free, gate) for i, j in pairs]

@@ -156,6 +156,15 @@ def _group_notes(names: Sequence[str], placed: np.ndarray, component: np.ndarray
     return notes
 
 
+def _free_space_record(calibration) -> dict:
+    """``report.json``'s account of the free-space test: threshold (0: off), strong pairs, their q90, a note."""
+    if calibration is None:
+        return {}
+    q90 = calibration.q90 if np.isfinite(calibration.q90) else None
+    return {"threshold": calibration.threshold, "n_strong": calibration.n_strong, "q90": q90,
+            "note": calibration.note()}
+
+
 def _ground_truth(gt) -> np.ndarray | None:
     """The caller's ``(len(scans), 4, 4)`` ground truth as float64, checked before any work."""
     if gt is None:
@@ -225,7 +234,7 @@ def register_scans(
             raise ValueError(f"viewpoints must be 'origin', None or one position per scan, got {viewpoints!r}")
         viewpoints = [np.zeros(3)] * len(scans)
     _check(scans, config, names=names, features=features, viewpoints=viewpoints, ground_truth=ground_truth)
-    if config.free_space > 0 and (viewpoints is None or features is not None):
+    if config.free_space != "auto" and config.free_space > 0 and (viewpoints is None or features is not None):
         raise ValueError("free_space needs each scan's sensor position: leave viewpoints='origin' (scans in sensor "
                          "coordinates) or give one per scan, and let the pipeline compute the features; or set "
                          "free_space=0")
@@ -319,4 +328,5 @@ def register_scans(
         sources=[str(Path(scans[k]).expanduser().resolve()) if isinstance(scans[k], (str, Path)) else None
                  for k in inputs.kept],
         cache_dir=None if cache is None else str(Path(cache.root).resolve()), fine=fine, quality=quality,
+        free_space=_free_space_record(registered.free_space),
     )  # fmt: skip

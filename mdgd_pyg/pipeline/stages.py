@@ -99,11 +99,59 @@ def pair_flag(reg: PairRegistration, config: PipelineConfig, voxel_size: float) 
         return "registration failed"
     if reg.n_inliers < config.min_inliers:
         return "too few inliers"
-    if config.free_space > 0 and reg.free_space is not None and reg.free_space > config.free_space:
+    if _threshold(config) > 0 and reg.free_space is not None and reg.free_space > config.free_space:
         return "free-space conflict"
     if config.graph == "pruned" and reg.residual >= config.prune_voxels * voxel_size:
         return "pruned"
     return ""
+
+
+def _threshold(config: PipelineConfig) -> float:
+    """The free-space threshold in force: 0 (off) while ``"auto"`` is not calibrated (:func:`calibrate_free_space`)."""
+    return 0.0 if config.free_space == "auto" else float(config.free_space)
+
+
+@dataclass(frozen=True)
+class FreeSpaceCalibration:
+    """How ``free_space="auto"`` resolved: ``threshold`` (0: off), from ``n_strong`` strong pairs whose violations'
+    90th percentile is ``q90`` (NaN when none was measured)."""
+
+    threshold: float
+    n_strong: int
+    q90: float
+
+    def note(self) -> str:
+        if self.threshold > 0:
+            return (f"free-space test on at {self.threshold:.3f}: the scans' origins agree with {self.n_strong} strong "
+                    f"pairs as viewpoints (90% of their violations below {self.q90:.3f})")
+        if self.n_strong < FREE_SPACE_MIN_STRONG:
+            return f"free-space test off: {self.n_strong} strong pair(s) measured, too few to calibrate it"
+        return (f"free-space test off: the scans' origins are not their viewpoints (the strong pairs' 90th-percentile "
+                f"violation is {self.q90:.3f})")
+
+
+#: :func:`calibrate_free_space` needs at least this many strong pairs with a measured violation
+FREE_SPACE_MIN_STRONG = 5
+
+
+def calibrate_free_space(regs: dict[Pair, PairRegistration], config: PipelineConfig) -> FreeSpaceCalibration:
+    """Resolve ``free_space="auto"`` on the registered pairs (docs/method.md §17.1).
+
+    The strong pairs (at least ``LINK_STRONG * config.min_inliers`` inliers) are nearly always right, so their
+    violations say whether each scan's origin is its viewpoint: at most ``FREE_SPACE_TRUST`` at the 90th percentile
+    for laser scans and RGB-D fragments, far more for scans in an object's frame. Trusted, the threshold is
+    ``max(FREE_SPACE_FLOOR, FREE_SPACE_SPREAD * q90)``; else (or with fewer than ``FREE_SPACE_MIN_STRONG`` measured
+    strong pairs) 0, off. A numeric ``config.free_space`` is returned as it is."""
+    from mdgd_pyg.config import FREE_SPACE_FLOOR, FREE_SPACE_SPREAD, FREE_SPACE_TRUST
+
+    strong = [r.free_space for r in regs.values() if r.ok and r.free_space is not None and r.free_space > 0
+              and r.n_inliers >= LINK_STRONG * config.min_inliers]
+    q90 = float(np.quantile(strong, 0.9)) if strong else float("nan")
+    if config.free_space != "auto":
+        return FreeSpaceCalibration(float(config.free_space), len(strong), q90)
+    if len(strong) < FREE_SPACE_MIN_STRONG or not q90 <= FREE_SPACE_TRUST:
+        return FreeSpaceCalibration(0.0, len(strong), q90)
+    return FreeSpaceCalibration(max(FREE_SPACE_FLOOR, FREE_SPACE_SPREAD * q90), len(strong), q90)
 
 
 def components(n: int, pairs: Sequence[Pair]) -> np.ndarray:
@@ -123,11 +171,13 @@ def components(n: int, pairs: Sequence[Pair]) -> np.ndarray:
 @dataclass(frozen=True)
 class RegisteredPairs:
     """The registration stage's output: ``registrations`` of every registered pair, their ``flags``
-    (:func:`pair_flag`), and the ``bridges`` registered to join groups."""
+    (:func:`pair_flag`), the ``bridges`` registered to join groups, and how the free-space test was set
+    (:func:`calibrate_free_space`; ``None`` when not measured)."""
 
     registrations: dict[Pair, PairRegistration]
     flags: dict[Pair, str]
     bridges: tuple[Pair, ...] = ()
+    free_space: FreeSpaceCalibration | None = None
 
     def used(self, chosen: Sequence[Pair]) -> list[Pair]:
         """Pairs in the pose graph (``chosen`` or bridges, flag ``""``), sorted."""
@@ -142,8 +192,10 @@ def register_pairs(features: Sequence[ScanFeatures], matches: dict[Pair, Matches
     best-scoring pairs between groups (``config.bridge``, :func:`_bridge`). ``cache`` / ``keys``: see
     :func:`~mdgd_pyg.frontend.stages.register_scene_pairs`."""
     regs = register_scene_pairs(features, matches, list(chosen), voxel_size, config, executor, cache=cache, keys=keys)
+    calibration = calibrate_free_space(regs, config) if config.measures_free_space() else None
+    config = config.replace(free_space=calibration.threshold if calibration else 0.0)
     flags = {p: pair_flag(r, config, voxel_size) for p, r in regs.items()}
-    out = RegisteredPairs(regs, flags)
+    out = RegisteredPairs(regs, flags, free_space=calibration)
     if config.graph == "sparse" and config.bridge:
         out = _bridge(out, features, matches, chosen, score, voxel_size, config, cache, keys)
     return verify_links(len(features), out, chosen, config, voxel_size)
@@ -195,12 +247,19 @@ def verify_links(n: int, registered: RegisteredPairs, chosen: Sequence[Pair], co
         at = X @ centre
         dist = np.linalg.norm(at[:, None, :3] - at[None, :, :3], axis=2)
         agree = (angle <= LINK_AGREE_DEG) & (dist <= LINK_AGREE_VOXELS * voxel_size)
-        best = int(np.argmax(agree.sum(1)))
-        keep = agree[best] if agree[best].sum() >= 2 else np.zeros(len(pairs), dtype=bool)
+        seen = np.array([_free_space_verified(regs[p], config) for p in pairs])
+        support = agree.sum(1) + agree @ seen  # a link the free-space test passed counts as a second view
+        best = int(np.argmax(support))
+        keep = agree[best] if support[best] >= 2 else np.zeros(len(pairs), dtype=bool)
         for p, k in zip(pairs, keep, strict=True):
             if not k:
                 flags[p] = "unverified link"
-    return RegisteredPairs(regs, flags, registered.bridges)
+    return RegisteredPairs(regs, flags, registered.bridges, registered.free_space)
+
+
+def _free_space_verified(reg: PairRegistration, config: PipelineConfig) -> bool:
+    """The pair passed a free-space test in force (a measured violation, not the 0 of too little shared view)."""
+    return _threshold(config) > 0 and reg.free_space is not None and 0 < reg.free_space <= config.free_space
 
 
 def _tree_poses(n: int, pairs: Sequence[Pair], regs: dict) -> np.ndarray:
@@ -251,7 +310,7 @@ def _bridge(done: RegisteredPairs, features, matches, chosen: Sequence[Pair], sc
                     break
         if not joined:
             break
-    return RegisteredPairs(regs, flags, tuple(added))
+    return RegisteredPairs(regs, flags, tuple(added), done.free_space)
 
 
 def pose_graph(n: int, used: Sequence[Pair], transforms: dict[Pair, np.ndarray], registered: RegisteredPairs,
