@@ -23,6 +23,11 @@ compares the two.
 sampling budget is too small for the inlier ratio. (It cannot shorten the sampling: the stopping rule depends only
 on the best inlier ratio, which the sampling finds too on the pairs where it stops early.)
 
+**SC² hypothesis** (``sc2=True``, optional): the pose of :func:`~mdgd_pyg.frontend.compatibility.sc2_register`
+(second-order compatibility, docs/method.md §20) competes the same way (the better of it and the clique's). Unlike
+the clique's, a good SC² pose does shorten the sampling: RANSAC starts from its inlier ratio, so the stopping rule
+is met after fewer samples.
+
 **ICR** = inliers at ``tau`` / ``|C|`` (the reference code's definition, docs/method.md §2.5; the paper divides by
 ``|F_a|``, the keypoint count, which is ``n_inliers / n_keypoints`` and can be recomputed from the result). **IPR** =
 share of the ``2n`` merged inlier points (``a``'s and ``T b``'s) on the largest plane (Open3D ``segment_plane``,
@@ -238,6 +243,7 @@ def register_pair(
     confidence: float = 0.999,
     seed: int = 0,
     clique: np.ndarray | None = None,
+    sc2: bool = False,
     icp: bool = False,
     icp_max_points: int | None = None,
     icp_min_inliers: int = 0,
@@ -255,6 +261,8 @@ def register_pair(
         clique: optional indices into ``matches`` of mutually consistent matches (``Consistency.clique`` from
             :func:`~mdgd_pyg.frontend.matching.geometric_consistency`); their Procrustes pose is one more
             hypothesis.
+        sc2: also estimate the SC² pose (:func:`~mdgd_pyg.frontend.compatibility.sc2_register`, same ``tau``) and
+            let it compete with the sampled (and clique) hypotheses; off by default.
         icp: refine with point-to-plane ICP on ``scan_a.points/normals`` and ``scan_b.points`` (both needed).
         icp_max_points: at most this many of ``scan_b.points`` in the ICP (seeded by ``seed``; default
             ``ICP_MAX_POINTS``, ``0``: all of them).
@@ -278,6 +286,12 @@ def register_pair(
     if clique is not None and len(clique) >= 3:
         Tc = weighted_procrustes(src[clique], dst[clique])
         init = (Tc, int((_residuals(Tc, src, dst) < tau).sum()))
+    if sc2:
+        from mdgd_pyg.frontend.compatibility import sc2_register
+
+        r2 = sc2_register(kp_a, kp_b, matches, voxel_size, inlier_factor=inlier_factor)
+        if r2.ok and (init is None or r2.n_inliers > init[1]):
+            init = (r2.T, r2.n_inliers)
     if method == "torch":
         with _one_thread():
             T, n0, drawn = _ransac_torch(torch.from_numpy(src), torch.from_numpy(dst), tau, max_iterations,
