@@ -7,25 +7,26 @@ matches and solves one pose per set.
 
 With matches ``k = 1..N``, ``p_k`` in scan a and ``q_k`` in scan b (``p ~ T q``), the steps are:
 
-1. **First-order compatibility** (the paper's eq. 2 with a hard threshold): two correct matches preserve lengths,
+1. **First-order compatibility** (the paper's length consistency, hard-thresholded): two correct matches preserve
+   lengths,
 
    .. math:: C_{ij} = [\, |\,\lVert p_i - p_j\rVert - \lVert q_i - q_j\rVert\,| < d \,], \qquad C_{ii} = 0,
 
    with ``d = compat_factor * v`` (default ``2 v``, the RANSAC inlier distance ``tau`` of
    :func:`~mdgd_pyg.frontend.pairwise.register_pair`: two inliers within ``tau`` of their targets differ in length
    by at most ``2 tau``, but most pairs of inliers are far below that, and a tighter ``d`` rejects more outliers).
-2. **Second-order compatibility** (eq. 4): ``SC² = C ⊙ (C C)``; ``SC²_ij`` counts the matches compatible with both
+2. **Second-order compatibility**: ``SC² = C ⊙ (C C)``; ``SC²_ij`` counts the matches compatible with both
    ``i`` and ``j`` when ``i`` and ``j`` are compatible themselves. An outlier may be compatible with an inlier by
    chance, but it rarely shares many compatible matches with it, so ``SC²`` separates inliers from outliers far
-   better than ``C`` (the paper's Theorem 1). Only the seeds' rows of ``SC²`` are needed, so the estimator forms
+   better than ``C`` (the paper's analysis). Only the seeds' rows of ``SC²`` are needed, so the estimator forms
    ``C[S] ⊙ (C[S] C)`` (``S x N`` instead of ``N x N`` of matrix products); :func:`sc2_matrix` gives the whole.
 3. **Seeds**: the spectral score of each match (the leading eigenvector of ``C``, power iteration: Leordeanu &
    Hebert's spectral matching, as the paper uses), non-maximum suppression (a match is a seed candidate only if no
    match whose keypoint in scan b lies within ``nms_factor * v`` scores higher), then the ``seed_ratio * N``
    highest (at least 1, at most ``max_seeds``).
-4. **Consensus sets** (the paper's §3.3, its first stage): for seed ``s``, the seed and the ``K - 1`` matches with the
-   largest ``SC²_sj`` among those compatible with it (``K = consensus``, default 30).
-5. **Pose per set** (eq. 8): weighted Procrustes, weights = the leading eigenvector of the set's local
+4. **Consensus sets** (the first of the paper's two sampling stages): for seed ``s``, the seed and the ``K - 1``
+   matches with the largest ``SC²_sj`` among those compatible with it (``K = consensus``, default 30).
+5. **Pose per set**: weighted Procrustes, weights = the leading eigenvector of the set's local
    ``SC²`` matrix ``C_S ⊙ (C_S C_S)`` (the paper's second stage keeps the set's top matches by this matrix; here its
    eigenvector weights all of them, which down-weights the chance members smoothly). All sets in one batch.
 6. **Selection**: the hypothesis with the most matches (all ``M``, not only the capped ``N``) within ``tau`` of their
@@ -34,9 +35,10 @@ With matches ``k = 1..N``, ``p_k`` in scan a and ``q_k`` in scan b (``p ~ T q``)
    fewer than 3 inliers keeps the previous pose.
 
 **The cap** (``max_matches``, default 1000): ``C`` and its eigenvector use the ``max_matches`` matches of smallest
-descriptor distance (mutual FPFH matches of a 5000-keypoint scan number 1000-3000). ``C`` costs ``N^2`` memory (4 MB
-in float32 at ``N = 1000``, 36 MB at 3000) and the seeds' ``SC²`` rows ``S N^2`` products: on 2 cores a pair takes
-about 30 ms at ``N = 1000`` against about 0.25 s at ``N = 3000`` (benchmarks/results/weak_pairs.md). The
+descriptor distance (mutual FPFH matches of 5000-keypoint scans: a median of 850-1140 a pair on the real sets of
+benchmarks/bench_weak_pairs.py, more on strong pairs). ``C`` costs ``N^2`` memory (4 MiB in float32 at ``N = 1000``,
+34 MiB at 3000) and the seeds' ``SC²`` rows ``S N^2`` products: on 2 cores a pair takes
+44 ms at ``N = 1000``, 174 ms at 2000 and 412 ms at 3000 on generated matches (docs/method.md §20). The
 hypotheses are still scored on every match.
 
 Everything is deterministic (no random numbers) and runs single-threaded on the CPU (small matrices: thread barriers
