@@ -64,6 +64,9 @@ class PipelineConfig:
         refine: rounds of the pairwise refinement (``fine="pairwise"``); 0 switches it off.
         refine_voxels: the pairwise refinement's ICP correspondence distance, in voxels.
         ransac_iterations, ransac_confidence: RANSAC's stopping rule.
+        sc2: the pose of second-order spatial compatibility (SC²-PCR, :mod:`mdgd_pyg.frontend.compatibility`,
+            docs/method.md §20) competes with RANSAC's hypotheses in every pairwise registration (about 25 ms a
+            pair).
         prune_voxels, prune_range_voxels: the Pruned rule (LMPR's 5 cm of 20 cm at 2.5 cm voxels, scaled to the
             voxel size; docs/method.md §12.2).
         candidates: which pairs get matched: ``"auto"`` (default): all pairs up to ``AUTO_ALL_PAIRS`` scans, grown
@@ -114,6 +117,7 @@ class PipelineConfig:
     refine_voxels: float = 1.0
     ransac_iterations: int = 50000
     ransac_confidence: float = 0.999
+    sc2: bool = False
     prune_voxels: float = 2.0
     prune_range_voxels: float = 8.0
     candidates: int | str = "auto"

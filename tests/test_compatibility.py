@@ -102,3 +102,19 @@ def test_sc2_is_deterministic_and_caps_the_matrix():
     np.testing.assert_array_equal(r1.T, r2.T)
     assert (r1.n_inliers, r1.n_seeds, r1.ok, r1.reason) == (r2.n_inliers, r2.n_seeds, r2.ok, r2.reason)
     assert r1.n_seeds <= 50  # 0.1 of the 500 capped matches
+
+
+def test_the_pipeline_setting_reaches_every_pair_registration():
+    """``PipelineConfig.sc2`` goes through the register jobs: at a RANSAC budget too small for 2 % inliers, the
+    stage finds the motion only with it on."""
+    from mdgd_pyg.config import PipelineConfig
+    from mdgd_pyg.frontend.descriptors import ScanFeatures
+    from mdgd_pyg.frontend.stages import register_scene_pairs
+
+    kp_a, kp_b, m, T, _ = _synthetic(30, 1470, seed=4)
+    feats = [ScanFeatures(kp, np.zeros((len(kp), 33), np.float32), 0.005) for kp in (kp_a, kp_b)]
+    config = PipelineConfig(progress=False, ransac_iterations=200, icp=False, free_space=0.0)
+    off = register_scene_pairs(feats, {(0, 1): m}, [(0, 1)], 0.005, config)[(0, 1)]
+    on = register_scene_pairs(feats, {(0, 1): m}, [(0, 1)], 0.005, config.replace(sc2=True))[(0, 1)]
+    assert on.n_inliers >= 25 and on.n_inliers > off.n_inliers
+    assert _errors(on.T, T)[0] < 0.5
