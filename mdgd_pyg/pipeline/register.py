@@ -156,6 +156,16 @@ def _group_notes(names: Sequence[str], placed: np.ndarray, component: np.ndarray
     return notes
 
 
+def _dropped(registered, check):
+    """``registered`` with the flags of the pairs the verification left out: ``"contradicted"`` for an unsupported
+    scan's pairs, ``"free-space conflict at the solution"`` for a cut."""
+    cut = {p for c in check.conflicts for p in c.cut}
+    flags = dict(registered.flags)
+    for p in check.drop:
+        flags[p] = "free-space conflict at the solution" if p in cut else "contradicted"
+    return replace(registered, flags=flags)
+
+
 def _free_space_record(calibration) -> dict:
     """``report.json``'s account of the free-space test: threshold (0: off), strong pairs, their q90, a note."""
     if calibration is None:
@@ -287,6 +297,15 @@ def register_scans(
                 transforms = {**transforms, **refined}
                 graph = stages.pose_graph(n, used, transforms, registered, score, conf_score, voxel, config)
                 poses = stages.synchronise(graph, config)
+    with times("verify"):  # split off what the scans contradict, then synchronise what is left again
+        check = stages.verify(feats, poses, used, transforms, registered, voxel, config)
+        verify_notes = check.notes(inputs.names)
+        if check.drop and len(check.drop) < len(used):
+            used = [p for p in used if p not in check.drop]
+            registered = _dropped(registered, check)
+            graph = stages.pose_graph(n, used, transforms, registered, score, conf_score, voxel, config)
+            poses = stages.synchronise(graph, config)
+    _warn(verify_notes)
     component = stages.components(n, used)
     placed = np.bincount(component, minlength=n)[component] >= 2
     poses[~placed] = np.eye(4)
@@ -323,7 +342,8 @@ def register_scans(
         edges=graph.edge_index.numpy().copy(), times=dict(times), graph=graph,
         points=[np.asarray(f.points if getattr(f, "points", None) is not None else f.keypoints) for f in feats],
         voxel_size=float(voxel), scale=float(graph.scale.item()), overlap=score, skipped=inputs.skipped,
-        warnings=[*inputs.notes, *notes, *link_notes, *group_notes, *(fine.notes if fine else fine_skipped)],
+        warnings=[*inputs.notes, *notes, *link_notes, *verify_notes, *group_notes,
+                  *(fine.notes if fine else fine_skipped)],
         config=config,
         sources=[str(Path(scans[k]).expanduser().resolve()) if isinstance(scans[k], (str, Path)) else None
                  for k in inputs.kept],

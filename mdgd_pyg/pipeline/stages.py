@@ -24,7 +24,7 @@ from mdgd_pyg.geometry import geodesic_angle, se3_inverse
 from mdgd_pyg.graph.construction import k_eff
 
 __all__ = ["NEEDS_OVERLAP_ESTIMATE", "candidate_pairs", "overlap_scores", "choose_pairs", "pair_flag",
-           "RegisteredPairs", "register_pairs", "verify_links", "components", "pose_graph", "synchronise",
+           "RegisteredPairs", "register_pairs", "verify_links", "components", "pose_graph", "synchronise", "verify",
            "refine_pairs", "fine_joint", "fine_quality"]
 
 # Synchronisers whose edge_conf overlap column must be an overlap estimate (the OverlapNet's), not a ranking.
@@ -346,6 +346,23 @@ def synchronise(graph, config: PipelineConfig) -> np.ndarray:
     from mdgd_pyg.sync import synchronize
 
     return np.asarray(synchronize(graph, config.sync), dtype=np.float64).reshape(graph.num_nodes, 4, 4)
+
+
+def verify(features: Sequence[ScanFeatures], poses: np.ndarray, used: Sequence[Pair],
+           transforms: dict[Pair, np.ndarray], registered: RegisteredPairs, voxel_size: float,
+           config: PipelineConfig):
+    """Check the synchronised ``poses`` against the used pairs and, where the free-space test is on, against the
+    scans' free space (:func:`mdgd_pyg.graph.verify.verify_solution`, docs/method.md §21): a
+    :class:`~mdgd_pyg.graph.verify.Verification` whose ``drop`` are the used pairs to leave out."""
+    from mdgd_pyg.graph.verify import verify_solution
+
+    regs = registered.registrations
+    threshold = registered.free_space.threshold if registered.free_space is not None else 0.0
+    points = [f.points for f in features]
+    usable = all(p is not None for p in points)
+    return verify_solution(poses, {p: transforms[p] for p in used}, {p: regs[p].n_inliers for p in used}, voxel_size,
+                           points if usable else None, [f.viewpoint for f in features] if usable else None,
+                           threshold, LINK_STRONG * config.min_inliers, {p: regs[p].free_space for p in used})
 
 
 def refine_pairs(features: Sequence[ScanFeatures], used: Sequence[Pair], poses: np.ndarray, voxel_size: float,

@@ -1,0 +1,229 @@
+r"""Check a synchronised solution against what the scans say about each other (docs/method.md §21).
+
+A pose graph's solution can be wrong in two ways that the synchroniser cannot see:
+
+* **a scan placed against its own evidence**: every registered pair of the scan disagrees with where the solution
+  puts it (the synchroniser averaged contradicting pairs, or the other scans out-voted them). Each used pair
+  ``(i, j)`` has a **residual** at the solution, the rotation angle and the translation distance between its
+  measured ``T_ij`` and ``P_i^{-1} P_j``; a pair *holds* when both are within ``EDGE_DEG`` degrees and
+  ``EDGE_VOXELS`` voxels. A scan with used pairs of which none holds is *unsupported*.
+* **a wrong join that agrees with itself**: a block of scans joined to the rest by pairs that are each plausible
+  and consistent with each other (a repeated façade, look-alike rooms), so every residual is small. It shows where
+  the solution puts two scans together that were never registered as a pair: one puts surfaces in space the other
+  saw as empty (:func:`~mdgd_pyg.frontend.visibility.free_space_violation`, where the free-space test is on). Such
+  a *conflict* between scans ``a`` and ``b`` of one group means that a wrong pair lies on every path between them;
+  the weakest set of pairs that separates them (a minimum cut, the pairs' inliers as capacities) is the wrong join
+  when each of its pairs is weak (fewer than ``strong_inliers``). Otherwise the conflict is only named.
+
+:func:`verify_solution` returns the pairs to drop (the unsupported scans' pairs and the weak cuts), the evidence,
+and one line per finding; the pipeline drops them, synchronises again and names the scans in its warnings.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mdgd_pyg.geometry import geodesic_angle, se3_inverse
+
+__all__ = ["EDGE_DEG", "EDGE_VOXELS", "EdgeResidual", "Conflict", "Verification", "edge_residuals",
+           "verify_solution"]
+
+Pair = tuple[int, int]
+
+#: a used pair holds at the solution when its measured pose is within this rotation (degrees) ...
+EDGE_DEG = 5.0
+#: ... and this many voxels of translation
+EDGE_VOXELS = 10.0
+
+
+@dataclass(frozen=True)
+class EdgeResidual:
+    """A used pair's disagreement with the solution: rotation ``deg`` and translation ``dist`` (scan units)."""
+
+    pair: Pair
+    deg: float
+    dist: float
+    holds: bool
+
+
+@dataclass(frozen=True)
+class Conflict:
+    """Scans ``a`` and ``b`` of one group, not registered as a pair, whose placed poses put ``violation`` of one's
+    points in the other's observed free space; ``cut``: the weak pairs that separate them (empty when the
+    weakest separation has a strong pair: then the conflict is only named)."""
+
+    a: int
+    b: int
+    violation: float
+    cut: tuple[Pair, ...]
+
+
+@dataclass(frozen=True)
+class Verification:
+    """:func:`verify_solution`'s findings: the ``residuals`` of the used pairs, the ``unsupported`` scans, the
+    free-space ``conflicts``, and ``drop``: the used pairs to leave out of the graph."""
+
+    residuals: list[EdgeResidual]
+    unsupported: list[int] = field(default_factory=list)
+    conflicts: list[Conflict] = field(default_factory=list)
+    drop: frozenset[Pair] = frozenset()
+
+    def notes(self, names: Sequence[str]) -> list[str]:
+        """One warning line per unsupported scan and per conflict, with the evidence."""
+        out = []
+        by_scan: dict[int, list[EdgeResidual]] = {}
+        for r in self.residuals:
+            for s in r.pair:
+                by_scan.setdefault(s, []).append(r)
+        for s in self.unsupported:
+            ev = ", ".join(f"{names[r.pair[0] if r.pair[1] == s else r.pair[1]]} {r.deg:.1f} deg / {r.dist:.3g}"
+                           for r in by_scan.get(s, [])[:5])
+            out.append(f"{names[s]}: none of its registered pairs agrees with where the others put it ({ev}); "
+                       "split off, not placed")
+        for c in self.conflicts:
+            head = (f"{names[c.a]} and {names[c.b]}: placed together, {c.violation:.0%} of one's points lie in space "
+                    "the other's sensor saw as empty")
+            if c.cut:
+                cut = ", ".join(f"{names[i]}-{names[j]}" for i, j in c.cut)
+                out.append(f"{head}; the weak pair(s) {cut} that joined them are left out (the scans split into "
+                           "separate groups)")
+            else:
+                out.append(f"{head}, though strong pairs join them: check that part of the result")
+        return out
+
+
+def edge_residuals(poses: np.ndarray, transforms: dict[Pair, np.ndarray], voxel_size: float) -> list[EdgeResidual]:
+    """The residual of every pair ``(i, j)`` of ``transforms`` (``T_ij`` maps scan j into scan i) at the solution
+    ``poses (N, 4, 4)`` scan->world."""
+    pairs = sorted(transforms)
+    if not pairs:
+        return []
+    i, j = np.array(pairs).T
+    T = np.stack([np.asarray(transforms[p], dtype=np.float64) for p in pairs])
+    S = se3_inverse(poses[i]) @ poses[j]
+    deg = np.degrees(geodesic_angle(T[:, :3, :3], S[:, :3, :3]))
+    dist = np.linalg.norm(T[:, :3, 3] - S[:, :3, 3], axis=1)
+    holds = (deg <= EDGE_DEG) & (dist <= EDGE_VOXELS * voxel_size)
+    return [EdgeResidual(p, float(d), float(t), bool(h)) for p, d, t, h in zip(pairs, deg, dist, holds, strict=True)]
+
+
+def _components(n: int, pairs: Sequence[Pair]) -> np.ndarray:
+    import networkx as nx
+
+    G = nx.Graph()
+    G.add_nodes_from(range(n))
+    G.add_edges_from(pairs)
+    out = np.zeros(n, dtype=np.int64)
+    for c, members in enumerate(nx.connected_components(G)):
+        out[list(members)] = c
+    return out
+
+
+def _boxes_touch(points: Sequence[np.ndarray], poses: np.ndarray, margin: float) -> np.ndarray:
+    """``(N, N)`` bool: the world-frame bounding boxes of the scans' points overlap (within ``margin``)."""
+    lo, hi = [], []
+    for p, P in zip(points, poses, strict=True):
+        w = np.asarray(p, dtype=np.float64) @ P[:3, :3].T + P[:3, 3]
+        lo.append(w.min(0) - margin)
+        hi.append(w.max(0) + margin)
+    lo, hi = np.stack(lo), np.stack(hi)
+    return np.all((lo[:, None] <= hi[None]) & (lo[None] <= hi[:, None]), axis=2)
+
+
+def _weak_cut(n: int, pairs: Sequence[Pair], inliers: dict[Pair, int], a: int, b: int,
+              strong_inliers: int) -> tuple[Pair, ...]:
+    """The minimum cut between ``a`` and ``b`` in the graph of ``pairs`` (capacities: inliers) when each of its
+    pairs is weak, else ``()``."""
+    import networkx as nx
+
+    G = nx.DiGraph()
+    G.add_nodes_from(range(n))
+    for p in pairs:
+        G.add_edge(p[0], p[1], capacity=inliers[p])
+        G.add_edge(p[1], p[0], capacity=inliers[p])
+    _, (side_a, _) = nx.minimum_cut(G, a, b)
+    cut = tuple(sorted(p for p in pairs if (p[0] in side_a) != (p[1] in side_a)))
+    return cut if cut and all(inliers[p] < strong_inliers for p in cut) else ()
+
+
+def verify_solution(poses: np.ndarray, transforms: dict[Pair, np.ndarray], inliers: dict[Pair, int],
+                    voxel_size: float, points: Sequence[np.ndarray] | None = None,
+                    viewpoints: Sequence[np.ndarray | None] | None = None, free_space: float = 0.0,
+                    strong_inliers: int = 30, measured: dict[Pair, float | None] | None = None) -> Verification:
+    """Check the solution ``poses (N, 4, 4)`` of the used pairs ``transforms`` (module docstring).
+
+    Args:
+        poses: scan->world poses of every scan (each group in its own frame).
+        transforms: ``T_ij`` of each used pair ``(i, j)``, ``i < j`` (maps scan j into scan i).
+        inliers: each used pair's RANSAC inliers (the cut capacities; ``strong_inliers`` or more: strong).
+        voxel_size: the registration voxel (residual bound, free-space cells).
+        points, viewpoints: each scan's down-sampled points and sensor position (its frame) for the free-space
+            check; ``free_space`` its threshold (0: no free-space check).
+        measured: each used pair's violation at its own registered pose, when known (those pairs are not
+            measured again).
+
+    Returns:
+        :class:`Verification`.
+    """
+    n = len(poses)
+    residuals = edge_residuals(poses, transforms, voxel_size)
+    holds = {r.pair: r.holds for r in residuals}
+    per_scan: dict[int, list[bool]] = {}
+    for p, h in holds.items():
+        for s in p:
+            per_scan.setdefault(s, []).append(h)
+    unsupported = sorted(s for s, hs in per_scan.items() if not any(hs))
+    drop = {p for p in transforms if p[0] in unsupported or p[1] in unsupported}
+    conflicts: list[Conflict] = []
+    if free_space > 0 and points is not None and viewpoints is not None:
+        conflicts = _free_space_conflicts(n, poses, transforms, inliers, voxel_size, points, viewpoints, free_space,
+                                          strong_inliers, drop, holds, measured or {})
+        for c in conflicts:
+            drop.update(c.cut)
+    return Verification(residuals, unsupported, conflicts, frozenset(drop))
+
+
+def _free_space_conflicts(n, poses, transforms, inliers, voxel_size, points, viewpoints, free_space,
+                          strong_inliers, drop, holds, measured) -> list[Conflict]:
+    """Pairs of scans of one group that the solution puts in each other's free space, worst first, each with the
+    weak cut that separates them (computed on the pairs left after the earlier cuts)."""
+    from mdgd_pyg.frontend.visibility import free_space_violation
+
+    kept = [p for p in transforms if p not in drop]
+    comp = _components(n, kept)
+    touch = _boxes_touch(points, poses, 2.0 * voxel_size)
+    sensors = np.stack([P[:3, :3] @ np.asarray(vp, dtype=np.float64) + P[:3, 3] if vp is not None
+                        else np.full(3, np.nan) for P, vp in zip(poses, viewpoints, strict=True)])
+    baseline = np.linalg.norm(sensors[:, None] - sensors[None], axis=2)
+    strong = [baseline[p] for p in kept if inliers[p] >= strong_inliers and holds.get(p)]
+    if not strong:
+        return []
+    reach = float(np.quantile(strong, 0.9))  # the threshold was calibrated on pairs seen this far apart
+    found = []
+    for a in range(n):
+        if viewpoints[a] is None:
+            continue
+        for b in range(a + 1, n):
+            if comp[a] != comp[b] or not touch[a, b] or viewpoints[b] is None or not baseline[a, b] <= reach:
+                continue
+            if holds.get((a, b)) and measured.get((a, b)) is not None:
+                continue  # a used pair at its own pose: the registration stage tested it
+            T = se3_inverse(poses[a]) @ poses[b]
+            v = free_space_violation(points[a], viewpoints[a], points[b], viewpoints[b], T, voxel_size)
+            if v > free_space:
+                found.append((v, a, b))
+    cuts: set[Pair] = set()
+    out = []
+    for v, a, b in sorted(found, reverse=True):
+        pairs = [p for p in kept if p not in cuts]
+        comp = _components(n, pairs)
+        if comp[a] != comp[b]:
+            continue  # an earlier cut already separated them
+        cut = _weak_cut(n, pairs, inliers, a, b, strong_inliers)
+        cuts.update(cut)
+        out.append(Conflict(a, b, float(v), cut))
+    comp = _components(n, [p for p in kept if p not in cuts])
+    return [c for c in out if c.cut or comp[c.a] == comp[c.b]]  # a conflict a later cut resolved is not named

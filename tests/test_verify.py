@@ -1,0 +1,86 @@
+"""Checking a synchronised solution against the scans (mdgd_pyg.graph.verify, docs/method.md §21)."""
+
+import numpy as np
+import pytest
+
+from mdgd_pyg.geometry import se3_inverse
+from mdgd_pyg.graph.verify import EDGE_DEG, edge_residuals, verify_solution
+
+
+def _rel(P, i, j):
+    return se3_inverse(P[i]) @ P[j]
+
+
+def _turn(deg):
+    a = np.radians(deg)
+    T = np.eye(4)
+    T[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+    return T
+
+
+def test_exact_pairs_hold_and_a_turned_pair_does_not():
+    P = np.stack([np.eye(4)] * 3)
+    P[1, :3, 3], P[2, :3, 3] = [1, 0, 0], [2, 0, 0]
+    T = {(0, 1): _rel(P, 0, 1), (1, 2): _rel(P, 1, 2) @ _turn(2 * EDGE_DEG)}
+    res = {r.pair: r for r in edge_residuals(P, T, 0.05)}
+    assert res[(0, 1)].holds and res[(0, 1)].deg < 1e-6 and res[(0, 1)].dist < 1e-9
+    assert not res[(1, 2)].holds and res[(1, 2)].deg == pytest.approx(2 * EDGE_DEG, abs=1e-6)
+
+
+def test_a_scan_no_pair_agrees_with_is_split_off_and_named():
+    P = np.stack([np.eye(4)] * 4)
+    for k in range(4):
+        P[k, :3, 3] = [k, 0, 0]
+    T = {(0, 1): _rel(P, 0, 1), (1, 2): _rel(P, 1, 2), (0, 2): _rel(P, 0, 2),
+         (2, 3): _rel(P, 2, 3) @ _turn(30), (1, 3): _rel(P, 1, 3) @ _turn(-40)}  # scan 3: both of its pairs disagree
+    ver = verify_solution(P, T, dict.fromkeys(T, 50), 0.05)
+    assert ver.unsupported == [3] and ver.drop == {(2, 3), (1, 3)}
+    (note,) = ver.notes(["a", "b", "c", "d"])
+    assert note.startswith("d: none of its registered pairs agrees") and "30.0 deg" in note
+    T[(2, 3)] = _rel(P, 2, 3)  # one pair that agrees is support enough
+    assert verify_solution(P, T, dict.fromkeys(T, 50), 0.05).unsupported == []
+
+
+@pytest.fixture(scope="module")
+def room():
+    from mdgd_pyg.synth import generate_scene
+    from mdgd_pyg.synth.overlap import voxel_downsample
+
+    scene = generate_scene("room", 1000, n_scans=6)
+    v = 0.05
+    return [voxel_downsample(np.asarray(s, np.float64), v) for s in scene.scans], scene.gt_poses, v
+
+
+def _blocks(gt, shift):
+    """Scans 0-2 and 3-5 as two blocks of strong pairs, joined by weak pairs that agree on ``shift`` of 3-5."""
+    P = gt.copy()
+    P[3:] = shift @ P[3:]
+    strong = [(0, 1), (1, 2), (0, 2), (3, 4), (4, 5), (3, 5)]
+    weak = [(2, 3), (1, 4)]
+    T = {p: _rel(P, *p) for p in strong + weak}  # every pair agrees with the solution: no residual shows it
+    inliers = {p: (200 if p in strong else 15) for p in T}
+    return P, T, inliers
+
+
+def test_a_block_joined_wrongly_by_weak_pairs_that_agree_is_cut_off(room):
+    pts, gt, v = room
+    shift = np.eye(4)
+    shift[:3, 3] = [0.0, 0.0, -0.6]  # scans 3-5 pushed 0.6 m: their walls in the free space of scans 0-2
+    P, T, inliers = _blocks(gt, gt[0] @ shift @ se3_inverse(gt[0]))
+    vps = [np.zeros(3)] * 6
+    ver = verify_solution(P, T, inliers, v, pts, vps, free_space=0.05, strong_inliers=30)
+    assert all(r.holds for r in ver.residuals) and ver.unsupported == []
+    assert ver.conflicts and set(ver.drop) == {(2, 3), (1, 4)}
+    assert "left out" in ver.notes([f"s{k}" for k in range(6)])[0]
+    assert not verify_solution(P, T, inliers, v, pts, vps, free_space=0.0).drop  # no free-space test: no evidence
+    strong = {p: 200 for p in T}  # the same join made of strong pairs is named, not cut
+    named = verify_solution(P, T, strong, v, pts, vps, free_space=0.05, strong_inliers=30)
+    assert named.conflicts and not named.drop and "though strong pairs join them" in named.notes(
+        [f"s{k}" for k in range(6)])[0]
+
+
+def test_the_right_solution_has_no_conflict(room):
+    pts, gt, v = room
+    P, T, inliers = _blocks(gt, np.eye(4))
+    ver = verify_solution(P, T, inliers, v, pts, [np.zeros(3)] * 6, free_space=0.05, strong_inliers=30)
+    assert not ver.conflicts and not ver.drop and not ver.notes([f"s{k}" for k in range(6)])
