@@ -164,3 +164,11 @@ def test_check_out_dir_accepts_new_and_existing_folders(tmp_path):
     check_out_dir(tmp_path)  # exists
     check_out_dir(tmp_path / "new" / "deeper")  # created later by the writer
     assert sorted(p.name for p in tmp_path.iterdir()) == []  # the probe leaves nothing behind
+
+
+def test_a_folder_expands_in_natural_order(tmp_path):
+    from mdgd_pyg.commands.register import expand_inputs
+
+    for name in ("full12.pcd", "full3.pcd", "full0.pcd", "notes.md", "Full100.pcd"):
+        (tmp_path / name).write_text("")
+    assert [p.name for p in expand_inputs([tmp_path])] == ["full0.pcd", "full3.pcd", "full12.pcd", "Full100.pcd"]

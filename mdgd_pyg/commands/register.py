@@ -124,14 +124,23 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
+def natural_key(path: Path) -> list:
+    """Sort key that orders numbers in a name by value: ``scan2`` before ``scan10`` (a recording's order)."""
+    import re
+
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", path.name)]
+
+
 def expand_inputs(items: list[Path]) -> list[Path]:
-    """Folders become their scan files (sorted); files are kept as given (missing ones fail later, by name)."""
+    """Folders become their scan files in natural order (``scan2`` before ``scan10``, so a recording keeps its
+    sequence); files are kept as given (missing ones fail later, by name)."""
     from mdgd_pyg.io.scans import SCAN_SUFFIXES
 
     out: list[Path] = []
     for item in items:
         if item.is_dir():
-            out.extend(sorted(f for f in item.iterdir() if f.is_file() and f.suffix.lower() in SCAN_SUFFIXES))
+            out.extend(sorted((f for f in item.iterdir() if f.is_file() and f.suffix.lower() in SCAN_SUFFIXES),
+                              key=natural_key))
         else:
             out.append(item)
     return out
