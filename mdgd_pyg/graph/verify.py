@@ -152,7 +152,8 @@ def _weak_cut(n: int, pairs: Sequence[Pair], inliers: dict[Pair, int], a: int, b
 def verify_solution(poses: np.ndarray, transforms: dict[Pair, np.ndarray], inliers: dict[Pair, int],
                     voxel_size: float, points: Sequence[np.ndarray] | None = None,
                     viewpoints: Sequence[np.ndarray | None] | None = None, free_space: float = 0.0,
-                    strong_inliers: int = 30, measured: dict[Pair, float | None] | None = None) -> Verification:
+                    strong_inliers: int = 30, measured: dict[Pair, float | None] | None = None,
+                    candidates: Sequence[Pair] | None = None) -> Verification:
     """Check the solution ``poses (N, 4, 4)`` of the used pairs ``transforms`` (module docstring).
 
     Args:
@@ -164,6 +165,8 @@ def verify_solution(poses: np.ndarray, transforms: dict[Pair, np.ndarray], inlie
             check; ``free_space`` its threshold (0: no free-space check).
         measured: each used pair's violation at its own registered pose, when known (those pairs are not
             measured again).
+        candidates: the pairs ``(a, b)``, ``a < b``, the free-space check may test (the matched pairs: all of them
+            up to 60 scans, ``O(N k)`` above); ``None``: every pair.
 
     Returns:
         :class:`Verification`.
@@ -179,15 +182,17 @@ def verify_solution(poses: np.ndarray, transforms: dict[Pair, np.ndarray], inlie
     drop = {p for p in transforms if p[0] in unsupported or p[1] in unsupported}
     conflicts: list[Conflict] = []
     if free_space > 0 and points is not None and viewpoints is not None:
+        if candidates is None:
+            candidates = [(a, b) for a in range(n) for b in range(a + 1, n)]
         conflicts = _free_space_conflicts(n, poses, transforms, inliers, voxel_size, points, viewpoints, free_space,
-                                          strong_inliers, drop, holds, measured or {})
+                                          strong_inliers, drop, holds, measured or {}, candidates)
         for c in conflicts:
             drop.update(c.cut)
     return Verification(residuals, unsupported, conflicts, frozenset(drop))
 
 
 def _free_space_conflicts(n, poses, transforms, inliers, voxel_size, points, viewpoints, free_space,
-                          strong_inliers, drop, holds, measured) -> list[Conflict]:
+                          strong_inliers, drop, holds, measured, candidates) -> list[Conflict]:
     """Pairs of scans of one group that the solution puts in each other's free space, worst first, each with the
     weak cut that separates them (computed on the pairs left after the earlier cuts)."""
     from mdgd_pyg.frontend.visibility import free_space_violation
@@ -203,18 +208,15 @@ def _free_space_conflicts(n, poses, transforms, inliers, voxel_size, points, vie
         return []
     reach = float(np.quantile(strong, 0.9))  # the threshold was calibrated on pairs seen this far apart
     found = []
-    for a in range(n):
-        if viewpoints[a] is None:
+    for a, b in candidates:
+        if comp[a] != comp[b] or not touch[a, b] or not baseline[a, b] <= reach:  # NaN: a scan without viewpoint
             continue
-        for b in range(a + 1, n):
-            if comp[a] != comp[b] or not touch[a, b] or viewpoints[b] is None or not baseline[a, b] <= reach:
-                continue
-            if holds.get((a, b)) and measured.get((a, b)) is not None:
-                continue  # a used pair at its own pose: the registration stage tested it
-            T = se3_inverse(poses[a]) @ poses[b]
-            v = free_space_violation(points[a], viewpoints[a], points[b], viewpoints[b], T, voxel_size)
-            if v > free_space:
-                found.append((v, a, b))
+        if holds.get((a, b)) and measured.get((a, b)) is not None:
+            continue  # a used pair at its own pose: the registration stage tested it
+        T = se3_inverse(poses[a]) @ poses[b]
+        v = free_space_violation(points[a], viewpoints[a], points[b], viewpoints[b], T, voxel_size)
+        if v > free_space:
+            found.append((v, a, b))
     cuts: set[Pair] = set()
     out = []
     for v, a, b in sorted(found, reverse=True):

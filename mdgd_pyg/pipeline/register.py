@@ -298,7 +298,7 @@ def register_scans(
                 graph = stages.pose_graph(n, used, transforms, registered, score, conf_score, voxel, config)
                 poses = stages.synchronise(graph, config)
     with times("verify"):  # split off what the scans contradict, then synchronise what is left again
-        check = stages.verify(feats, poses, used, transforms, registered, voxel, config)
+        check = stages.verify(feats, poses, used, transforms, registered, voxel, config, candidates)
         verify_notes = check.notes(inputs.names)
         if check.drop and len(check.drop) < len(used):
             used = [p for p in used if p not in check.drop]
