@@ -36,9 +36,36 @@ def test_a_scan_no_pair_agrees_with_is_split_off_and_named():
     ver = verify_solution(P, T, dict.fromkeys(T, 50), 0.05)
     assert ver.unsupported == [3] and ver.drop == {(2, 3), (1, 3)}
     (note,) = ver.notes(["a", "b", "c", "d"])
-    assert note.startswith("d: none of its registered pairs agrees") and "30.0 deg" in note
+    assert note.startswith("d: its registered pairs disagree with where the others put it") and "30.0 deg" in note
     T[(2, 3)] = _rel(P, 2, 3)  # one pair that agrees is support enough
     assert verify_solution(P, T, dict.fromkeys(T, 50), 0.05).unsupported == []
+
+
+def _two_cores(weak):
+    """Scans 0-1 and 2-3 bound by strong pairs; ``weak``: ``{pair: (inliers, turn in degrees)}`` between them."""
+    P = np.stack([np.eye(4)] * 4)
+    for k in range(4):
+        P[k, :3, 3] = [k, 0, 0]
+    T = {(0, 1): _rel(P, 0, 1), (2, 3): _rel(P, 2, 3)}
+    inliers = {(0, 1): 300, (2, 3): 250}
+    for p, (n, deg) in weak.items():
+        T[p], inliers[p] = _rel(P, *p) @ _turn(deg), n
+    return P, T, inliers
+
+
+def test_a_join_that_follows_weaker_evidence_against_stronger_is_split():
+    # sparse object views: the solution follows a 15-inlier pair while a 19-inlier one says it is 80 deg off
+    P, T, inliers = _two_cores({(0, 2): (15, 0.0), (1, 3): (19, 80.0)})
+    ver = verify_solution(P, T, inliers, 0.05, strong_inliers=30)
+    (sp,) = ver.splits
+    assert (sp.side_a, sp.side_b, sp.agree, sp.against) == ((0, 1), (2, 3), ((0, 2),), ((1, 3),))
+    assert ver.drop == {(0, 2), (1, 3)} and ver.unsupported == []
+    assert "contradict each other" in ver.notes(["a", "b", "c", "d"])[0]
+    # the demo room's pattern: one right weak pair (19) and two wrong ones (10, 11) that agree with nothing
+    P, T, inliers = _two_cores({(0, 2): (19, 0.0), (1, 3): (11, 80.0), (0, 3): (10, -60.0)})
+    assert not verify_solution(P, T, inliers, 0.05, strong_inliers=30).drop
+    P, T, inliers = _two_cores({(0, 2): (15, 20.0), (1, 3): (15, -20.0)})  # averaged: neither holds
+    assert verify_solution(P, T, inliers, 0.05, strong_inliers=30).drop == {(0, 2), (1, 3)}
 
 
 @pytest.fixture(scope="module")

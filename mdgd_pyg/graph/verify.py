@@ -2,11 +2,14 @@ r"""Check a synchronised solution against what the scans say about each other (d
 
 A pose graph's solution can be wrong in two ways that the synchroniser cannot see:
 
-* **a scan placed against its own evidence**: every registered pair of the scan disagrees with where the solution
-  puts it (the synchroniser averaged contradicting pairs, or the other scans out-voted them). Each used pair
-  ``(i, j)`` has a **residual** at the solution, the rotation angle and the translation distance between its
-  measured ``T_ij`` and ``P_i^{-1} P_j``; a pair *holds* when both are within ``EDGE_DEG`` degrees and
-  ``EDGE_VOXELS`` voxels. A scan with used pairs of which none holds is *unsupported*.
+* **a join placed against its own evidence**. Each used pair ``(i, j)`` has a **residual** at the solution, the
+  rotation angle and the translation distance between its measured ``T_ij`` and ``P_i^{-1} P_j``; a pair *holds*
+  when both are within ``EDGE_DEG`` degrees and ``EDGE_VOXELS`` voxels. The strong pairs that hold (at least
+  ``strong_inliers``) bind scans into *cores*. Two cores (or a core and a lone scan) are joined by the other used
+  pairs between them; the join is *contradicted* when the pairs that hold carry fewer inliers together than the
+  strongest pair that does not: the solution then follows weaker evidence against stronger (on sparse object
+  views, a weak pair 5° off against one 84° off; or nothing holds at all, the synchroniser having averaged
+  contradicting pairs). A scan none of whose pairs holds is the simplest case.
 * **a wrong join that agrees with itself**: a block of scans joined to the rest by pairs that are each plausible
   and consistent with each other (a repeated façade, look-alike rooms), so every residual is small. It shows where
   the solution puts two scans together that were never registered as a pair: one puts surfaces in space the other
@@ -15,7 +18,7 @@ A pose graph's solution can be wrong in two ways that the synchroniser cannot se
   the weakest set of pairs that separates them (a minimum cut, the pairs' inliers as capacities) is the wrong join
   when each of its pairs is weak (fewer than ``strong_inliers``). Otherwise the conflict is only named.
 
-:func:`verify_solution` returns the pairs to drop (the unsupported scans' pairs and the weak cuts), the evidence,
+:func:`verify_solution` returns the pairs to drop (the contradicted joins' pairs and the weak cuts), the evidence,
 and one line per finding; the pipeline drops them, synchronises again and names the scans in its warnings.
 """
 
@@ -50,6 +53,17 @@ class EdgeResidual:
 
 
 @dataclass(frozen=True)
+class Split:
+    """A contradicted join between the scans ``side_a`` and ``side_b`` (each a core of strong pairs that hold, or
+    one scan): the used pairs between them that hold (``agree``) and that do not (``against``)."""
+
+    side_a: tuple[int, ...]
+    side_b: tuple[int, ...]
+    agree: tuple[Pair, ...]
+    against: tuple[Pair, ...]
+
+
+@dataclass(frozen=True)
 class Conflict:
     """Scans ``a`` and ``b`` of one group, not registered as a pair, whose placed poses put ``violation`` of one's
     points in the other's observed free space; ``cut``: the weak pairs that separate them (empty when the
@@ -63,26 +77,44 @@ class Conflict:
 
 @dataclass(frozen=True)
 class Verification:
-    """:func:`verify_solution`'s findings: the ``residuals`` of the used pairs, the ``unsupported`` scans, the
-    free-space ``conflicts``, and ``drop``: the used pairs to leave out of the graph."""
+    """:func:`verify_solution`'s findings: the ``residuals`` of the used pairs, the contradicted joins
+    (``splits``), the free-space ``conflicts``, and ``drop``: the used pairs to leave out of the graph."""
 
     residuals: list[EdgeResidual]
-    unsupported: list[int] = field(default_factory=list)
+    splits: list[Split] = field(default_factory=list)
     conflicts: list[Conflict] = field(default_factory=list)
     drop: frozenset[Pair] = frozenset()
 
+    @property
+    def unsupported(self) -> list[int]:
+        """Scans split off alone with no pair that holds."""
+        return sorted(sp.side_b[0] if len(sp.side_b) == 1 else sp.side_a[0] for sp in self.splits
+                      if not sp.agree and 1 in (len(sp.side_a), len(sp.side_b)))
+
     def notes(self, names: Sequence[str]) -> list[str]:
-        """One warning line per unsupported scan and per conflict, with the evidence."""
+        """One warning line per contradicted join and per free-space conflict, with the evidence."""
         out = []
-        by_scan: dict[int, list[EdgeResidual]] = {}
-        for r in self.residuals:
-            for s in r.pair:
-                by_scan.setdefault(s, []).append(r)
-        for s in self.unsupported:
-            ev = ", ".join(f"{names[r.pair[0] if r.pair[1] == s else r.pair[1]]} {r.deg:.1f} deg / {r.dist:.3g}"
-                           for r in by_scan.get(s, [])[:5])
-            out.append(f"{names[s]}: none of its registered pairs agrees with where the others put it ({ev}); "
-                       "split off, not placed")
+        res = {r.pair: r for r in self.residuals}
+
+        def pair(p: Pair) -> str:
+            return f"{names[p[0]]}-{names[p[1]]} ({res[p].deg:.1f} deg / {res[p].dist:.3g} off)"
+
+        def side(members: tuple[int, ...]) -> str:
+            shown = ", ".join(names[k] for k in members[:4])
+            return shown + (f" and {len(members) - 4} more" if len(members) > 4 else "")
+
+        for sp in self.splits:
+            against = ", ".join(pair(p) for p in sp.against[:4])
+            if not sp.agree and 1 in (len(sp.side_a), len(sp.side_b)):
+                lone = sp.side_b[0] if len(sp.side_b) == 1 else sp.side_a[0]
+                out.append(f"{names[lone]}: its registered pairs disagree with where the others put it ({against}); "
+                           "split off")
+                continue
+            agree = ", ".join(pair(p) for p in sp.agree[:4])
+            why = (f"the solution follows {agree} but disagrees with the stronger {against}" if agree else
+                   f"none of them agrees with the solution ({against})")
+            out.append(f"the pairs that join {side(sp.side_a)} with {side(sp.side_b)} contradict each other: {why}; "
+                       "left out, the two parts are registered separately")
         for c in self.conflicts:
             head = (f"{names[c.a]} and {names[c.b]}: placed together, {c.violation:.0%} of one's points lie in space "
                     "the other's sensor saw as empty")
@@ -174,12 +206,8 @@ def verify_solution(poses: np.ndarray, transforms: dict[Pair, np.ndarray], inlie
     n = len(poses)
     residuals = edge_residuals(poses, transforms, voxel_size)
     holds = {r.pair: r.holds for r in residuals}
-    per_scan: dict[int, list[bool]] = {}
-    for p, h in holds.items():
-        for s in p:
-            per_scan.setdefault(s, []).append(h)
-    unsupported = sorted(s for s, hs in per_scan.items() if not any(hs))
-    drop = {p for p in transforms if p[0] in unsupported or p[1] in unsupported}
+    splits = _contradicted_joins(n, transforms, holds, inliers, strong_inliers)
+    drop = {p for sp in splits for p in (*sp.agree, *sp.against)}
     conflicts: list[Conflict] = []
     if free_space > 0 and points is not None and viewpoints is not None:
         if candidates is None:
@@ -188,7 +216,27 @@ def verify_solution(poses: np.ndarray, transforms: dict[Pair, np.ndarray], inlie
                                           strong_inliers, drop, holds, measured or {}, candidates)
         for c in conflicts:
             drop.update(c.cut)
-    return Verification(residuals, unsupported, conflicts, frozenset(drop))
+    return Verification(residuals, splits, conflicts, frozenset(drop))
+
+
+def _contradicted_joins(n: int, transforms: dict[Pair, np.ndarray], holds: dict[Pair, bool],
+                        inliers: dict[Pair, int], strong_inliers: int) -> list[Split]:
+    """The joins between cores (components of the strong pairs that hold) whose agreeing pairs carry fewer inliers
+    than their strongest disagreeing one (module docstring)."""
+    core = _components(n, [p for p in transforms if holds[p] and inliers[p] >= strong_inliers])
+    links: dict[tuple[int, int], list[Pair]] = {}
+    for p in sorted(transforms):
+        a, b = int(core[p[0]]), int(core[p[1]])
+        if a != b:
+            links.setdefault((min(a, b), max(a, b)), []).append(p)
+    out = []
+    for (a, b), pairs in links.items():
+        agree = tuple(p for p in pairs if holds[p])
+        against = tuple(sorted((p for p in pairs if not holds[p]), key=lambda p: -inliers[p]))
+        if against and sum(inliers[p] for p in agree) < inliers[against[0]]:
+            members = (tuple(np.flatnonzero(core == a).tolist()), tuple(np.flatnonzero(core == b).tolist()))
+            out.append(Split(*members, agree, against))
+    return out
 
 
 def _free_space_conflicts(n, poses, transforms, inliers, voxel_size, points, viewpoints, free_space,
