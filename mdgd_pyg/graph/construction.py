@@ -39,6 +39,7 @@ __all__ = [
     "k_eff",
     "prior_weight",
     "usable_pairs",
+    "components",
     "GRAPH_MODES",
 ]
 
@@ -268,3 +269,18 @@ def translation_scale(rel_pose, voxel_size: float | None = None) -> float:
     if voxel_size is not None:
         s = max(s, 10.0 * float(voxel_size))
     return s if s > 0 else 1.0
+
+
+def components(n: int, pairs) -> np.ndarray:
+    """Connected components of the ``pairs`` ``(i, j)`` of ``n`` scans: ``(n,)`` int, numbered by decreasing size (0 =
+    largest), ties by smallest member."""
+    import networkx as nx
+
+    G = nx.Graph()
+    G.add_nodes_from(range(n))
+    G.add_edges_from(pairs)
+    comps = sorted(nx.connected_components(G), key=lambda c: (-len(c), min(c)))
+    out = np.zeros(n, dtype=np.int64)
+    for c, members in enumerate(comps):
+        out[list(members)] = c
+    return out

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mdgd_pyg.geometry import geodesic_angle, se3_inverse
+from mdgd_pyg.graph.construction import components
 
 __all__ = ["EDGE_DEG", "EDGE_VOXELS", "EdgeResidual", "Conflict", "Verification", "edge_residuals",
            "verify_solution"]
@@ -142,18 +143,6 @@ def edge_residuals(poses: np.ndarray, transforms: dict[Pair, np.ndarray], voxel_
     return [EdgeResidual(p, float(d), float(t), bool(h)) for p, d, t, h in zip(pairs, deg, dist, holds, strict=True)]
 
 
-def _components(n: int, pairs: Sequence[Pair]) -> np.ndarray:
-    import networkx as nx
-
-    G = nx.Graph()
-    G.add_nodes_from(range(n))
-    G.add_edges_from(pairs)
-    out = np.zeros(n, dtype=np.int64)
-    for c, members in enumerate(nx.connected_components(G)):
-        out[list(members)] = c
-    return out
-
-
 def _boxes_touch(points: Sequence[np.ndarray], poses: np.ndarray, margin: float) -> np.ndarray:
     """``(N, N)`` bool: the world-frame bounding boxes of the scans' points overlap (within ``margin``)."""
     lo, hi = [], []
@@ -223,7 +212,7 @@ def _contradicted_joins(n: int, transforms: dict[Pair, np.ndarray], holds: dict[
                         inliers: dict[Pair, int], strong_inliers: int) -> list[Split]:
     """The joins between cores (components of the strong pairs that hold) whose agreeing pairs carry fewer inliers
     than their strongest disagreeing one (module docstring)."""
-    core = _components(n, [p for p in transforms if holds[p] and inliers[p] >= strong_inliers])
+    core = components(n, [p for p in transforms if holds[p] and inliers[p] >= strong_inliers])
     links: dict[tuple[int, int], list[Pair]] = {}
     for p in sorted(transforms):
         a, b = int(core[p[0]]), int(core[p[1]])
@@ -246,7 +235,7 @@ def _free_space_conflicts(n, poses, transforms, inliers, voxel_size, points, vie
     from mdgd_pyg.frontend.visibility import free_space_violation
 
     kept = [p for p in transforms if p not in drop]
-    comp = _components(n, kept)
+    comp = components(n, kept)
     touch = _boxes_touch(points, poses, 2.0 * voxel_size)
     sensors = np.stack([P[:3, :3] @ np.asarray(vp, dtype=np.float64) + P[:3, 3] if vp is not None
                         else np.full(3, np.nan) for P, vp in zip(poses, viewpoints, strict=True)])
@@ -269,11 +258,11 @@ def _free_space_conflicts(n, poses, transforms, inliers, voxel_size, points, vie
     out = []
     for v, a, b in sorted(found, reverse=True):
         pairs = [p for p in kept if p not in cuts]
-        comp = _components(n, pairs)
+        comp = components(n, pairs)
         if comp[a] != comp[b]:
             continue  # an earlier cut already separated them
         cut = _weak_cut(n, pairs, inliers, a, b, strong_inliers)
         cuts.update(cut)
         out.append(Conflict(a, b, float(v), cut))
-    comp = _components(n, [p for p in kept if p not in cuts])
+    comp = components(n, [p for p in kept if p not in cuts])
     return [c for c in out if c.cut or comp[c.a] == comp[c.b]]  # a conflict a later cut resolved is not named

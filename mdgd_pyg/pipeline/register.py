@@ -157,8 +157,8 @@ def _group_notes(names: Sequence[str], placed: np.ndarray, component: np.ndarray
 
 
 def _dropped(registered, check):
-    """``registered`` with the flags of the pairs the verification left out: ``"contradicted"`` for an unsupported
-    scan's pairs, ``"free-space conflict at the solution"`` for a cut."""
+    """``registered`` with the flags of the pairs the verification left out: ``"contradicted"`` for a contradicted
+    join's pairs, ``"free-space conflict at the solution"`` for a cut."""
     cut = {p for c in check.conflicts for p in c.cut}
     flags = dict(registered.flags)
     for p in check.drop:

@@ -21,7 +21,7 @@ from mdgd_pyg.frontend.jobs import PairRegistration, icp_job
 from mdgd_pyg.frontend.matching import Matches
 from mdgd_pyg.frontend.stages import Pair, PairStatistics, map_jobs, register_scene_pairs
 from mdgd_pyg.geometry import geodesic_angle, se3_inverse
-from mdgd_pyg.graph.construction import k_eff
+from mdgd_pyg.graph.construction import components, k_eff
 
 __all__ = ["NEEDS_OVERLAP_ESTIMATE", "candidate_pairs", "overlap_scores", "choose_pairs", "pair_flag",
            "RegisteredPairs", "register_pairs", "verify_links", "components", "pose_graph", "synchronise", "verify",
@@ -152,20 +152,6 @@ def calibrate_free_space(regs: dict[Pair, PairRegistration], config: PipelineCon
     if len(strong) < FREE_SPACE_MIN_STRONG or not q90 <= FREE_SPACE_TRUST:
         return FreeSpaceCalibration(0.0, len(strong), q90)
     return FreeSpaceCalibration(max(FREE_SPACE_FLOOR, FREE_SPACE_SPREAD * q90), len(strong), q90)
-
-
-def components(n: int, pairs: Sequence[Pair]) -> np.ndarray:
-    """Connected components of ``pairs``, numbered by decreasing size (0 = largest), ties by smallest member."""
-    import networkx as nx
-
-    G = nx.Graph()
-    G.add_nodes_from(range(n))
-    G.add_edges_from(pairs)
-    comps = sorted(nx.connected_components(G), key=lambda c: (-len(c), min(c)))
-    out = np.zeros(n, dtype=np.int64)
-    for c, members in enumerate(comps):
-        out[list(members)] = c
-    return out
 
 
 @dataclass(frozen=True)
