@@ -17,9 +17,9 @@ GRAPH_MODES = ("sparse", "full", "pruned")
 FINE_MODES = ("off", "pairwise", "joint")
 MIN_INLIERS = 10  # RANSAC reports success from 3 inliers; chance alignments of FPFH matches reach ~5-8
 MIN_POINTS = 10  # fewer points cannot give normals, FPFH or a pose
-#: free_space="auto": the test is trusted when the strong pairs' 90th-percentile violation is at most this; the
-#: threshold is then max(FREE_SPACE_FLOOR, FREE_SPACE_SPREAD * that percentile) (docs/method.md §17.1)
-FREE_SPACE_TRUST, FREE_SPACE_FLOOR, FREE_SPACE_SPREAD = 0.05, 0.05, 3.0
+#: free_space="auto": the test is trusted when the strong pairs' median violation is at most this; the threshold
+#: is then max(FREE_SPACE_FLOOR, FREE_SPACE_SPREAD * that median) (docs/method.md §17.1)
+FREE_SPACE_TRUST, FREE_SPACE_FLOOR, FREE_SPACE_SPREAD = 0.03, 0.05, 5.0
 AUTO_ALL_PAIRS = 60  # candidates="auto": every pair is matched up to this many scans, grown candidates above
 
 
@@ -49,11 +49,11 @@ class PipelineConfig:
             of the pose graph ("free-space conflict"). ``"auto"`` (default): measured on every registered pair
             (10-40 ms a pair) and calibrated on the data: the test is on only when the strong pairs (at least
             ``LINK_STRONG * min_inliers`` inliers, nearly always right) agree with their scans' origins as
-            viewpoints (90th percentile of their violations at most ``FREE_SPACE_TRUST``), with the threshold
-            ``max(FREE_SPACE_FLOOR, FREE_SPACE_SPREAD * that percentile)``; a weak pair that joins two groups and
-            passes the test then counts as verified (§19). On the real kitchen, the outdoor LiDAR half and the
-            turntable it turns on (right pairs' 90th percentile 0.034, 0.026, 0.003); on the Stanford bunny, whose
-            origin is not the scanner (0.27), it stays off. A number ``F > 0``: always on at ``F``; 0: off, and
+            viewpoints (median of their violations at most ``FREE_SPACE_TRUST``), with the threshold
+            ``max(FREE_SPACE_FLOOR, FREE_SPACE_SPREAD * that median)``; a weak pair that joins two groups and
+            passes the test then counts as verified (§19). On the real kitchen and the outdoor LiDAR half it turns
+            on (strong pairs' median 0.016 each); on the Stanford bunny, whose origin is not the scanner (0.09), it
+            stays off. A number ``F > 0``: always on at ``F``; 0: off, and
             not measured.
         bridge: sparse graph only: when the registered pairs leave the scans in several groups, also try the
             best-scoring pairs between groups (at most ``k_eff`` per group and round).

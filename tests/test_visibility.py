@@ -106,12 +106,13 @@ def test_auto_free_space_turns_on_only_where_the_strong_pairs_agree_with_the_vie
     from mdgd_pyg.pipeline.stages import FREE_SPACE_MIN_STRONG, calibrate_free_space
 
     config = PipelineConfig()
-    laser = {(0, k): _reg(100, 0.01 + 0.002 * k) for k in range(1, 11)}  # strong pairs, q90 ~0.03
+    laser = {(0, k): _reg(100, 0.01 + 0.002 * k) for k in range(1, 11)}  # strong pairs, median 0.021
     laser[(1, 2)] = _reg(12, 0.30)  # a weak wrong pair does not enter the calibration
+    laser[(1, 3)] = _reg(40, 0.25)  # one wrong strong pair (a sparse LiDAR subset had one in 9) moves it little
     cal = calibrate_free_space(laser, config)
-    q90 = float(np.quantile([0.01 + 0.002 * k for k in range(1, 11)], 0.9))
-    assert cal.n_strong == 10 and cal.q90 == pytest.approx(q90)
-    assert cal.threshold == pytest.approx(max(FREE_SPACE_FLOOR, FREE_SPACE_SPREAD * q90)) and "on at" in cal.note()
+    median = float(np.median([0.01 + 0.002 * k for k in range(1, 11)] + [0.25]))
+    assert cal.n_strong == 11 and cal.median == pytest.approx(median)
+    assert cal.threshold == pytest.approx(max(FREE_SPACE_FLOOR, FREE_SPACE_SPREAD * median)) and "on at" in cal.note()
     obj = {(0, k): _reg(100, 0.05 * k) for k in range(1, 11)}  # an object's frame: right pairs violate a lot
     assert calibrate_free_space(obj, config).threshold == 0.0
     few = dict(list(laser.items())[: FREE_SPACE_MIN_STRONG - 1])

@@ -167,11 +167,11 @@ def _dropped(registered, check):
 
 
 def _free_space_record(calibration) -> dict:
-    """``report.json``'s account of the free-space test: threshold (0: off), strong pairs, their q90, a note."""
+    """``report.json``'s account of the free-space test: threshold (0: off), strong pairs, their median, a note."""
     if calibration is None:
         return {}
-    q90 = calibration.q90 if np.isfinite(calibration.q90) else None
-    return {"threshold": calibration.threshold, "n_strong": calibration.n_strong, "q90": q90,
+    median = calibration.median if np.isfinite(calibration.median) else None
+    return {"threshold": calibration.threshold, "n_strong": calibration.n_strong, "median": median,
             "note": calibration.note()}
 
 

@@ -82,7 +82,7 @@ class RegistrationResult:
         cache_dir: the job cache's folder when the run used one.
         fine: the joint fine stage's :class:`~mdgd_pyg.fine.FineResult` (``None`` with ``fine="off"`` or
             ``"pairwise"``).
-        free_space: how the free-space test was set (``threshold``, 0 when off; ``n_strong``, ``q90``, ``note``;
+        free_space: how the free-space test was set (``threshold``, 0 when off; ``n_strong``, ``median``, ``note``;
             :func:`~mdgd_pyg.pipeline.stages.calibrate_free_space`), empty when not measured.
         quality: ``{"crispness": {...}}`` (:meth:`mdgd_pyg.metrics.Crispness.as_dict` of the final poses) and, when
             ground truth was given, ``"crispness_gt"``; empty when not computed.

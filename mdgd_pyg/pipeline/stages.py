@@ -114,20 +114,20 @@ def _threshold(config: PipelineConfig) -> float:
 @dataclass(frozen=True)
 class FreeSpaceCalibration:
     """How ``free_space="auto"`` resolved: ``threshold`` (0: off), from ``n_strong`` strong pairs whose violations'
-    90th percentile is ``q90`` (NaN when none was measured)."""
+    median is ``median`` (NaN when none was measured)."""
 
     threshold: float
     n_strong: int
-    q90: float
+    median: float
 
     def note(self) -> str:
         if self.threshold > 0:
             return (f"free-space test on at {self.threshold:.3f}: the scans' origins agree with {self.n_strong} strong "
-                    f"pairs as viewpoints (90% of their violations below {self.q90:.3f})")
+                    f"pairs as viewpoints (median violation {self.median:.3f})")
         if self.n_strong < FREE_SPACE_MIN_STRONG:
             return f"free-space test off: {self.n_strong} strong pair(s) measured, too few to calibrate it"
-        return (f"free-space test off: the scans' origins are not their viewpoints (the strong pairs' 90th-percentile "
-                f"violation is {self.q90:.3f})")
+        return (f"free-space test off: the scans' origins are not their viewpoints (the strong pairs' median "
+                f"violation is {self.median:.3f})")
 
 
 #: :func:`calibrate_free_space` needs at least this many strong pairs with a measured violation
@@ -137,21 +137,23 @@ FREE_SPACE_MIN_STRONG = 5
 def calibrate_free_space(regs: dict[Pair, PairRegistration], config: PipelineConfig) -> FreeSpaceCalibration:
     """Resolve ``free_space="auto"`` on the registered pairs (docs/method.md §17.1).
 
-    The strong pairs (at least ``LINK_STRONG * config.min_inliers`` inliers) are nearly always right, so their
-    violations say whether each scan's origin is its viewpoint: at most ``FREE_SPACE_TRUST`` at the 90th percentile
-    for laser scans and RGB-D fragments, far more for scans in an object's frame. Trusted, the threshold is
-    ``max(FREE_SPACE_FLOOR, FREE_SPACE_SPREAD * q90)``; else (or with fewer than ``FREE_SPACE_MIN_STRONG`` measured
-    strong pairs) 0, off. A numeric ``config.free_space`` is returned as it is."""
+    The strong pairs (at least ``LINK_STRONG * config.min_inliers`` inliers) are mostly right, so their median
+    violation says whether each scan's origin is its viewpoint: at most ``FREE_SPACE_TRUST`` for laser scans and
+    RGB-D fragments, far more for scans in an object's frame. The median holds while at least half of them are
+    right (a sparse LiDAR subset had one wrong strong pair in 9, which put the 90th percentile at 0.07). Trusted,
+    the threshold is ``max(FREE_SPACE_FLOOR, FREE_SPACE_SPREAD * median)``; else (or with fewer than
+    ``FREE_SPACE_MIN_STRONG`` measured strong pairs) 0, off. A numeric ``config.free_space`` is returned as it
+    is."""
     from mdgd_pyg.config import FREE_SPACE_FLOOR, FREE_SPACE_SPREAD, FREE_SPACE_TRUST
 
     strong = [r.free_space for r in regs.values() if r.ok and r.free_space is not None and r.free_space > 0
               and r.n_inliers >= LINK_STRONG * config.min_inliers]
-    q90 = float(np.quantile(strong, 0.9)) if strong else float("nan")
+    median = float(np.median(strong)) if strong else float("nan")
     if config.free_space != "auto":
-        return FreeSpaceCalibration(float(config.free_space), len(strong), q90)
-    if len(strong) < FREE_SPACE_MIN_STRONG or not q90 <= FREE_SPACE_TRUST:
-        return FreeSpaceCalibration(0.0, len(strong), q90)
-    return FreeSpaceCalibration(max(FREE_SPACE_FLOOR, FREE_SPACE_SPREAD * q90), len(strong), q90)
+        return FreeSpaceCalibration(float(config.free_space), len(strong), median)
+    if len(strong) < FREE_SPACE_MIN_STRONG or not median <= FREE_SPACE_TRUST:
+        return FreeSpaceCalibration(0.0, len(strong), median)
+    return FreeSpaceCalibration(max(FREE_SPACE_FLOOR, FREE_SPACE_SPREAD * median), len(strong), median)
 
 
 @dataclass(frozen=True)
