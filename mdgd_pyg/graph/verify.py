@@ -10,6 +10,13 @@ A pose graph's solution can be wrong in two ways that the synchroniser cannot se
   strongest pair that does not: the solution then follows weaker evidence against stronger (on sparse object
   views, a weak pair 5° off against one 84° off; or nothing holds at all, the synchroniser having averaged
   contradicting pairs). A scan none of whose pairs holds is the simplest case.
+* **a join that rests on one weak pair**: a *bridge* of the used graph (its only pair between two sides) with
+  fewer than ``strong_inliers`` inliers, which no other pair confirms. At the solution every matched pair across
+  the bridge implies a pose, and its mutual matches that land within ``2 v`` of each other under it are its
+  *implied inliers*. A right join has others: on the outdoor LiDAR half, the weak pair that joins scans 72-87 to
+  the rest (29 inliers) has 27 other pairs across with 5-64 implied inliers. A chance alignment has none: a pair
+  with 12 inliers that turned two LiDAR scans by 180° had at most 4 across it. A bridge whose other pairs across
+  reach fewer than ``min_inliers`` implied inliers is left out.
 * **a wrong join that agrees with itself**: a block of scans joined to the rest by pairs that are each plausible
   and consistent with each other (a repeated façade, look-alike rooms), so every residual is small. It shows where
   the solution puts two scans together that were never registered as a pair: one puts surfaces in space the other
@@ -26,6 +33,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -65,6 +73,17 @@ class Split:
 
 
 @dataclass(frozen=True)
+class LoneBridge:
+    """A weak ``bridge`` between ``side_a`` and ``side_b`` that no other matched pair across confirms: the most
+    implied inliers of another pair across is ``best`` (0 when there is no other)."""
+
+    bridge: Pair
+    side_a: tuple[int, ...]
+    side_b: tuple[int, ...]
+    best: int
+
+
+@dataclass(frozen=True)
 class Conflict:
     """Scans ``a`` and ``b`` of one group, not registered as a pair, whose placed poses put ``violation`` of one's
     points in the other's observed free space; ``cut``: the weak pairs that separate them (empty when the
@@ -79,12 +98,14 @@ class Conflict:
 @dataclass(frozen=True)
 class Verification:
     """:func:`verify_solution`'s findings: the ``residuals`` of the used pairs, the contradicted joins
-    (``splits``), the free-space ``conflicts``, and ``drop``: the used pairs to leave out of the graph."""
+    (``splits``), the free-space ``conflicts``, ``drop``: the used pairs to leave out of the graph, and the weak
+    ``bridges`` nothing confirms."""
 
     residuals: list[EdgeResidual]
     splits: list[Split] = field(default_factory=list)
     conflicts: list[Conflict] = field(default_factory=list)
     drop: frozenset[Pair] = frozenset()
+    bridges: list[LoneBridge] = field(default_factory=list)
 
     @property
     def unsupported(self) -> list[int]:
@@ -116,6 +137,11 @@ class Verification:
                    f"none of them agrees with the solution ({against})")
             out.append(f"the pairs that join {side(sp.side_a)} with {side(sp.side_b)} contradict each other: {why}; "
                        "left out, the two parts are registered separately")
+        for b in self.bridges:
+            i, j = b.bridge
+            out.append(f"{names[i]}-{names[j]} alone joins {side(b.side_a)} with {side(b.side_b)}, and no other pair "
+                       f"of them agrees with it (at most {b.best} matches of another pair fit its pose); left out, "
+                       "the two parts are registered separately")
         for c in self.conflicts:
             head = (f"{names[c.a]} and {names[c.b]}: placed together, {c.violation:.0%} of one's points lie in space "
                     "the other's sensor saw as empty")
@@ -174,7 +200,8 @@ def verify_solution(poses: np.ndarray, transforms: dict[Pair, np.ndarray], inlie
                     voxel_size: float, points: Sequence[np.ndarray] | None = None,
                     viewpoints: Sequence[np.ndarray | None] | None = None, free_space: float = 0.0,
                     strong_inliers: int = 30, measured: dict[Pair, float | None] | None = None,
-                    candidates: Sequence[Pair] | None = None) -> Verification:
+                    candidates: Sequence[Pair] | None = None, keypoints: Sequence[np.ndarray] | None = None,
+                    matches: dict[Pair, Any] | None = None, min_inliers: int = 10) -> Verification:
     """Check the solution ``poses (N, 4, 4)`` of the used pairs ``transforms`` (module docstring).
 
     Args:
@@ -188,6 +215,9 @@ def verify_solution(poses: np.ndarray, transforms: dict[Pair, np.ndarray], inlie
             measured again).
         candidates: the pairs ``(a, b)``, ``a < b``, the free-space check may test (the matched pairs: all of them
             up to 60 scans, ``O(N k)`` above); ``None``: every pair.
+        keypoints, matches: each scan's keypoints ``(K_i, 3)`` and each matched pair's
+            :class:`~mdgd_pyg.frontend.matching.Matches`, for the weak-bridge check (``None``: no such check);
+            ``min_inliers``: the implied inliers another pair across a weak bridge needs to confirm it.
 
     Returns:
         :class:`Verification`.
@@ -197,6 +227,11 @@ def verify_solution(poses: np.ndarray, transforms: dict[Pair, np.ndarray], inlie
     holds = {r.pair: r.holds for r in residuals}
     splits = _contradicted_joins(n, transforms, holds, inliers, strong_inliers)
     drop = {p for sp in splits for p in (*sp.agree, *sp.against)}
+    bridges = []
+    if keypoints is not None and matches is not None:
+        bridges = _lone_bridges(n, poses, [p for p in transforms if p not in drop], inliers, voxel_size, keypoints,
+                                matches, strong_inliers, min_inliers)
+        drop.update(b.bridge for b in bridges)
     conflicts: list[Conflict] = []
     if free_space > 0 and points is not None and viewpoints is not None:
         if candidates is None:
@@ -205,7 +240,61 @@ def verify_solution(poses: np.ndarray, transforms: dict[Pair, np.ndarray], inlie
                                           strong_inliers, drop, holds, measured or {}, candidates)
         for c in conflicts:
             drop.update(c.cut)
-    return Verification(residuals, splits, conflicts, frozenset(drop))
+    return Verification(residuals, splits, conflicts, frozenset(drop), bridges)
+
+
+def implied_inliers(poses: np.ndarray, keypoints: Sequence[np.ndarray], pair: Pair, matches, tau: float) -> int:
+    """How many of a pair's mutual matches land within ``tau`` of each other under the solution's relative pose."""
+    i, j = pair
+    if len(matches) == 0:
+        return 0
+    T = se3_inverse(poses[i]) @ poses[j]
+    a = np.asarray(keypoints[i], dtype=np.float64)[matches.idx_a]
+    b = np.asarray(keypoints[j], dtype=np.float64)[matches.idx_b]
+    return int((np.linalg.norm(b @ T[:3, :3].T + T[:3, 3] - a, axis=1) < tau).sum())
+
+
+def _lone_bridges(n: int, poses: np.ndarray, kept: Sequence[Pair], inliers: dict[Pair, int], voxel_size: float,
+                  keypoints: Sequence[np.ndarray], matches: dict[Pair, Any], strong_inliers: int,
+                  min_inliers: int) -> list[LoneBridge]:
+    """The weak bridges of the graph of ``kept`` pairs that no other matched pair across confirms (module
+    docstring), left out one at a time, the weakest first: a right pair that hangs on a wrong one (two scans
+    turned together) stays, as its own group, once the wrong one is out. A bridge with no other matched pair
+    across has nothing to contradict it and stays."""
+    import networkx as nx
+
+    G = nx.Graph()
+    G.add_nodes_from(range(n))
+    G.add_edges_from(kept)
+    tau = 2.0 * voxel_size
+    implied: dict[Pair, int] = {}
+    out: list[LoneBridge] = []
+    for _ in range(len(kept)):
+        found = []
+        for u, v in nx.bridges(G):
+            p = (min(u, v), max(u, v))
+            if inliers[p] >= strong_inliers:
+                continue
+            comp = nx.node_connected_component(G, p[0])
+            G.remove_edge(*p)
+            side = nx.node_connected_component(G, p[0])
+            G.add_edge(*p)
+            others = [q for q in matches
+                      if q != p and q[0] in comp and q[1] in comp and (q[0] in side) != (q[1] in side)]
+            if not others:
+                continue
+            for q in others:
+                if q not in implied:
+                    implied[q] = implied_inliers(poses, keypoints, q, matches[q], tau)
+            best = max(implied[q] for q in others)
+            if best < min_inliers:
+                found.append(LoneBridge(p, tuple(sorted(side)), tuple(sorted(comp - side)), best))
+        if not found:
+            break
+        weakest = min(found, key=lambda b: (inliers[b.bridge], b.bridge))
+        G.remove_edge(*weakest.bridge)
+        out.append(weakest)
+    return out
 
 
 def _contradicted_joins(n: int, transforms: dict[Pair, np.ndarray], holds: dict[Pair, bool],

@@ -158,11 +158,14 @@ def _group_notes(names: Sequence[str], placed: np.ndarray, component: np.ndarray
 
 def _dropped(registered, check):
     """``registered`` with the flags of the pairs the verification left out: ``"contradicted"`` for a contradicted
-    join's pairs, ``"free-space conflict at the solution"`` for a cut."""
+    join's pairs, ``"unconfirmed bridge"`` for a weak bridge nothing confirms, ``"free-space conflict at the
+    solution"`` for a cut."""
     cut = {p for c in check.conflicts for p in c.cut}
+    lone = {b.bridge for b in check.bridges}
     flags = dict(registered.flags)
     for p in check.drop:
-        flags[p] = "free-space conflict at the solution" if p in cut else "contradicted"
+        flags[p] = ("free-space conflict at the solution" if p in cut else "unconfirmed bridge" if p in lone
+                    else "contradicted")
     return replace(registered, flags=flags)
 
 
@@ -298,7 +301,7 @@ def register_scans(
                 graph = stages.pose_graph(n, used, transforms, registered, score, conf_score, voxel, config)
                 poses = stages.synchronise(graph, config)
     with times("verify"):  # split off what the scans contradict, then synchronise what is left again
-        check = stages.verify(feats, poses, used, transforms, registered, voxel, config, candidates)
+        check = stages.verify(feats, poses, used, transforms, registered, voxel, config, matches)
         verify_notes = check.notes(inputs.names)
         if check.drop and len(check.drop) < len(used):
             used = [p for p in used if p not in check.drop]

@@ -338,10 +338,11 @@ def synchronise(graph, config: PipelineConfig) -> np.ndarray:
 
 def verify(features: Sequence[ScanFeatures], poses: np.ndarray, used: Sequence[Pair],
            transforms: dict[Pair, np.ndarray], registered: RegisteredPairs, voxel_size: float,
-           config: PipelineConfig, candidates: Sequence[Pair] | None = None):
+           config: PipelineConfig, matches: dict[Pair, Matches] | None = None):
     """Check the synchronised ``poses`` against the used pairs and, where the free-space test is on, against the
-    scans' free space on the matched ``candidates`` (:func:`mdgd_pyg.graph.verify.verify_solution`, docs/method.md
-    §21): a :class:`~mdgd_pyg.graph.verify.Verification` whose ``drop`` are the used pairs to leave out."""
+    scans' free space, on the matched pairs (``matches``, which also confirm or not each weak bridge;
+    :func:`mdgd_pyg.graph.verify.verify_solution`, docs/method.md §21): a
+    :class:`~mdgd_pyg.graph.verify.Verification` whose ``drop`` are the used pairs to leave out."""
     from mdgd_pyg.graph.verify import verify_solution
 
     regs = registered.registrations
@@ -351,7 +352,8 @@ def verify(features: Sequence[ScanFeatures], poses: np.ndarray, used: Sequence[P
     return verify_solution(poses, {p: transforms[p] for p in used}, {p: regs[p].n_inliers for p in used}, voxel_size,
                            points if usable else None, [f.viewpoint for f in features] if usable else None,
                            threshold, LINK_STRONG * config.min_inliers, {p: regs[p].free_space for p in used},
-                           candidates)
+                           None if matches is None else sorted(matches), [f.keypoints for f in features], matches,
+                           config.min_inliers)
 
 
 def refine_pairs(features: Sequence[ScanFeatures], used: Sequence[Pair], poses: np.ndarray, voxel_size: float,
