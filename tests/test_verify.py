@@ -111,3 +111,40 @@ def test_the_right_solution_has_no_conflict(room):
     P, T, inliers = _blocks(gt, np.eye(4))
     ver = verify_solution(P, T, inliers, v, pts, [np.zeros(3)] * 6, free_space=0.05, strong_inliers=30)
     assert not ver.conflicts and not ver.drop and not ver.notes([f"s{k}" for k in range(6)])
+
+
+def _keypoint_pairs(P, n_kp=200, seed=0):
+    """Keypoints of each scan in its frame (one shared set of world points seen by all) and, for every pair, the
+    mutual matches a chance alignment leaves: the true correspondences of 20 % of the points."""
+    from mdgd_pyg.frontend.matching import Matches
+
+    rng = np.random.default_rng(seed)
+    world = rng.uniform(-2, 2, (n_kp, 3))
+    kps = [(world - P[k][:3, 3]) @ P[k][:3, :3] for k in range(len(P))]  # scan frame: R^T (x - t)
+    idx = np.arange(n_kp // 5)
+    matches = {(i, j): Matches(idx, idx, np.zeros(len(idx), np.float32))
+               for i in range(len(P)) for j in range(i + 1, len(P))}
+    return kps, matches
+
+
+def test_a_weak_bridge_no_other_pair_confirms_is_left_out_and_a_confirmed_one_stays():
+    from mdgd_pyg.geometry import se3_inverse
+
+    gt = np.stack([np.eye(4)] * 5)
+    for k in range(5):
+        gt[k, :3, 3] = [0.3 * k, 0, 0]
+    kps, matches = _keypoint_pairs(gt)
+    strong = [(0, 1), (1, 2), (0, 2)]
+    # scans 3-4 hang on (2, 3), 12 inliers: placed right, every pair across has its true matches
+    T = {p: se3_inverse(gt[p[0]]) @ gt[p[1]] for p in [*strong, (2, 3), (3, 4)]}
+    inliers = {**dict.fromkeys(strong, 200), (2, 3): 12, (3, 4): 40}
+    ok = verify_solution(gt, T, inliers, 0.05, keypoints=kps, matches=matches, min_inliers=10)
+    assert not ok.bridges and not ok.drop
+    # the same bridge turned by 180 degrees: scans 3-4 placed wrong together; no other pair across fits
+    P = gt.copy()
+    flip = np.diag([-1.0, -1.0, 1.0, 1.0])
+    P[3:] = P[2] @ flip @ se3_inverse(P[2]) @ P[3:]
+    T = {p: se3_inverse(P[p[0]]) @ P[p[1]] for p in T}
+    ver = verify_solution(P, T, inliers, 0.05, keypoints=kps, matches=matches, min_inliers=10)
+    assert [b.bridge for b in ver.bridges] == [(2, 3)] and ver.drop == {(2, 3)}  # (3, 4) stays: their own group
+    assert "alone joins" in ver.notes([f"s{k}" for k in range(5)])[0]
