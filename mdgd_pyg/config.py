@@ -64,9 +64,10 @@ class PipelineConfig:
         refine: rounds of the pairwise refinement (``fine="pairwise"``); 0 switches it off.
         refine_voxels: the pairwise refinement's ICP correspondence distance, in voxels.
         ransac_iterations, ransac_confidence: RANSAC's stopping rule.
-        sc2: the pose of second-order spatial compatibility (SC²-PCR, :mod:`mdgd_pyg.frontend.compatibility`,
-            docs/method.md §20) competes with RANSAC's hypotheses in every pairwise registration (about 25 ms a
-            pair).
+        sc2: second-order spatial compatibility (SC²-PCR, :mod:`mdgd_pyg.frontend.compatibility`, docs/method.md
+            §20) in the pairwise registration: ``"off"``; ``"weak"``: it re-checks a RANSAC pose with fewer than
+            ``3 * min_inliers`` inliers and replaces it when it finds more; ``"all"``: its pose competes with
+            RANSAC's in every pair (about 25 ms a pair).
         prune_voxels, prune_range_voxels: the Pruned rule (LMPR's 5 cm of 20 cm at 2.5 cm voxels, scaled to the
             voxel size; docs/method.md §12.2).
         candidates: which pairs get matched: ``"auto"`` (default): all pairs up to ``AUTO_ALL_PAIRS`` scans, grown
@@ -117,7 +118,7 @@ class PipelineConfig:
     refine_voxels: float = 1.0
     ransac_iterations: int = 50000
     ransac_confidence: float = 0.999
-    sc2: bool = False
+    sc2: str = "off"
     prune_voxels: float = 2.0
     prune_range_voxels: float = 8.0
     candidates: int | str = "auto"
@@ -143,6 +144,8 @@ class PipelineConfig:
             raise ValueError(f"candidates must be 'all', 'auto', 'grow' or a positive int, got {self.candidates!r}")
         if self.free_space != "auto" and (isinstance(self.free_space, str) or not 0.0 <= self.free_space <= 1.0):
             raise ValueError(f"free_space must be 'auto' or a fraction in [0, 1] (0: off), got {self.free_space!r}")
+        if self.sc2 not in ("off", "weak", "all"):
+            raise ValueError(f"sc2 must be 'off', 'weak' or 'all', got {self.sc2!r}")
         if self.sequential < 0:
             raise ValueError(f"sequential must be >= 0 scans (0: off), got {self.sequential}")
         if self.screen < 0:

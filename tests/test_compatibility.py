@@ -115,6 +115,9 @@ def test_the_pipeline_setting_reaches_every_pair_registration():
     feats = [ScanFeatures(kp, np.zeros((len(kp), 33), np.float32), 0.005) for kp in (kp_a, kp_b)]
     config = PipelineConfig(progress=False, ransac_iterations=200, icp=False, free_space=0.0)
     off = register_scene_pairs(feats, {(0, 1): m}, [(0, 1)], 0.005, config)[(0, 1)]
-    on = register_scene_pairs(feats, {(0, 1): m}, [(0, 1)], 0.005, config.replace(sc2=True))[(0, 1)]
-    assert on.n_inliers >= 25 and on.n_inliers > off.n_inliers
-    assert _errors(on.T, T)[0] < 0.5
+    on = register_scene_pairs(feats, {(0, 1): m}, [(0, 1)], 0.005, config.replace(sc2="all"))[(0, 1)]
+    weak = register_scene_pairs(feats, {(0, 1): m}, [(0, 1)], 0.005, config.replace(sc2="weak"))[(0, 1)]
+    assert on.n_inliers >= 25 and on.n_inliers > off.n_inliers and weak.n_inliers >= 25
+    assert _errors(on.T, T)[0] < 0.5 and _errors(weak.T, T)[0] < 0.5
+    with pytest.raises(ValueError, match="sc2"):
+        config.replace(sc2=True)

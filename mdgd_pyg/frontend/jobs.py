@@ -110,13 +110,15 @@ class PairRegistration:
 def register_job(feat_a: ScanFeatures, feat_b: ScanFeatures, matches: Matches, voxel_size: float, seed: int,
                  icp: bool = True, ransac_iterations: int = 50000, ransac_confidence: float = 0.999,
                  residual_range: float | None = None, threads: int = 1,
-                 free_space: bool = True, icp_min_inliers: int = 0, sc2: bool = False) -> PairRegistration:
+                 free_space: bool = True, icp_min_inliers: int = 0, sc2: str = "off",
+                 sc2_below: int = 0) -> PairRegistration:
     """RANSAC + Procrustes (+ point-to-plane ICP when both scans have down-sampled points) of scan b onto scan a.
 
     ``residual_range``: also measure the median NN residual over distances below it (Pruned graphs; needs the
     down-sampled points). ``free_space``: also measure the free-space violation (when both scans have a viewpoint
     and down-sampled points; about 10-20 ms a pair). ``icp_min_inliers``: no ICP for a RANSAC pose with fewer
-    inliers (:data:`~mdgd_pyg.frontend.pairwise.ICP_GATE`). ``sc2``: the SC² pose competes with RANSAC's
+    inliers (:data:`~mdgd_pyg.frontend.pairwise.ICP_GATE`). ``sc2``: ``"all"``: the SC² pose competes with RANSAC's;
+    ``"weak"``: it re-checks a RANSAC pose with fewer than ``sc2_below`` inliers
     (:func:`~mdgd_pyg.frontend.pairwise.register_pair`).
     """
     from mdgd_pyg.frontend.pairwise import median_nn_distance, register_pair
@@ -126,7 +128,8 @@ def register_job(feat_a: ScanFeatures, feat_b: ScanFeatures, matches: Matches, v
     with limit_threads(threads):
         res = register_pair(feat_a.keypoints, feat_b.keypoints, matches, voxel_size, seed=seed, icp=use_icp,
                             max_iterations=ransac_iterations, confidence=ransac_confidence,
-                            icp_min_inliers=icp_min_inliers, sc2=sc2, scan_a=feat_a if use_icp else None,
+                            icp_min_inliers=icp_min_inliers, sc2=sc2 == "all",
+                            sc2_below=sc2_below if sc2 == "weak" else 0, scan_a=feat_a if use_icp else None,
                             scan_b=feat_b if use_icp else None)
         T = np.asarray(res.T, dtype=np.float64)
         residual = None

@@ -23,7 +23,8 @@ compares the two.
 sampling budget is too small for the inlier ratio. (It cannot shorten the sampling: the stopping rule depends only
 on the best inlier ratio, which the sampling finds too on the pairs where it stops early.)
 
-**SC² hypothesis** (``sc2=True``, optional): the pose of :func:`~mdgd_pyg.frontend.compatibility.sc2_register`
+**SC² hypothesis** (``sc2=True``, optional; or ``sc2_below=k``: only as a re-check of a RANSAC pose with fewer than
+``k`` inliers): the pose of :func:`~mdgd_pyg.frontend.compatibility.sc2_register`
 (second-order compatibility, docs/method.md §20) competes the same way (the better of it and the clique's). Unlike
 the clique's, a good SC² pose does shorten the sampling: RANSAC starts from its inlier ratio, so the stopping rule
 is met after fewer samples.
@@ -244,6 +245,7 @@ def register_pair(
     seed: int = 0,
     clique: np.ndarray | None = None,
     sc2: bool = False,
+    sc2_below: int = 0,
     icp: bool = False,
     icp_max_points: int | None = None,
     icp_min_inliers: int = 0,
@@ -263,6 +265,8 @@ def register_pair(
             hypothesis.
         sc2: also estimate the SC² pose (:func:`~mdgd_pyg.frontend.compatibility.sc2_register`, same ``tau``) and
             let it compete with the sampled (and clique) hypotheses; off by default.
+        sc2_below: a re-check instead: only when RANSAC's best hypothesis has fewer inliers than this, estimate the
+            SC² pose and keep it if it has more (0: never).
         icp: refine with point-to-plane ICP on ``scan_a.points/normals`` and ``scan_b.points`` (both needed).
         icp_max_points: at most this many of ``scan_b.points`` in the ICP (seeded by ``seed``; default
             ``ICP_MAX_POINTS``, ``0``: all of them).
@@ -300,6 +304,12 @@ def register_pair(
         T, n0, drawn = _ransac_open3d(src, dst, tau, max_iterations, confidence, seed)
         if init is not None and init[1] > n0:  # Open3D cannot be seeded with a hypothesis: compare afterwards
             T, n0 = init
+    if not sc2 and sc2_below > 0 and n0 < sc2_below:
+        from mdgd_pyg.frontend.compatibility import sc2_register
+
+        r2 = sc2_register(kp_a, kp_b, matches, voxel_size, inlier_factor=inlier_factor)
+        if r2.ok and r2.n_inliers > n0:
+            T, n0 = r2.T, r2.n_inliers
     if n0 < 3:
         return _failed(m, f"no RANSAC hypothesis with >= 3 inliers among {m} matches", drawn)
     for r in (2 * tau, tau):

@@ -328,10 +328,11 @@ def register_scene_pairs(features: Sequence[ScanFeatures], matches: dict[Pair, M
     free = config.measures_free_space()  # measured only when it is used (10-40 ms a pair)
     # no ICP on a RANSAC pose that cannot reach the graph (pairwise.ICP_GATE)
     gate = math.ceil(pairwise.ICP_GATE * config.min_inliers) if config.icp else 0
-    items = [(features[i], features[j], matches[(i, j)], *settings, config.threads, free, gate, config.sc2)
+    below = 3 * config.min_inliers  # sc2="weak": re-check the poses that are not strong (pipeline.stages.LINK_STRONG)
+    items = [(features[i], features[j], matches[(i, j)], *settings, config.threads, free, gate, config.sc2, below)
              for i, j in pairs]
     pool = config.job_threads() if executor is None and config.threads == 1 else 1  # one-thread jobs, on threads
-    sc2 = ("sc2",) if config.sc2 else ()  # keys without SC² stay those of the runs before it existed
+    sc2 = () if config.sc2 == "off" else ("sc2", config.sc2, below)  # keys without SC² stay as before it existed
     done = cached_map_jobs(register_job, items, _pair_keys("register", keys, pairs, *settings, free, gate, *sc2),
                            "register", cache, executor, config.progress, desc, pool)
     return dict(zip(pairs, done, strict=True))
