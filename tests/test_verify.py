@@ -61,8 +61,11 @@ def test_a_join_that_follows_weaker_evidence_against_stronger_is_split():
     assert (sp.side_a, sp.side_b, sp.agree, sp.against) == ((0, 1), (2, 3), ((0, 2),), ((1, 3),))
     assert ver.drop == {(0, 2), (1, 3)} and ver.unsupported == []
     assert "contradict each other" in ver.notes(["a", "b", "c", "d"])[0]
-    # the demo room's pattern: one right weak pair (19) and two wrong ones (10, 11) that agree with nothing
-    P, T, inliers = _two_cores({(0, 2): (19, 0.0), (1, 3): (11, 80.0), (0, 3): (10, -60.0)})
+    # the same followed the other way (the bunny with the learned ranking): 19 against 15 is no margin either
+    P, T, inliers = _two_cores({(0, 2): (19, 0.0), (1, 3): (15, 80.0)})
+    assert verify_solution(P, T, inliers, 0.05, strong_inliers=30).drop == {(0, 2), (1, 3)}
+    # one weak pair the solution follows with twice the inliers of the one that disagrees: kept
+    P, T, inliers = _two_cores({(0, 2): (25, 0.0), (1, 3): (12, 80.0)})
     assert not verify_solution(P, T, inliers, 0.05, strong_inliers=30).drop
     P, T, inliers = _two_cores({(0, 2): (15, 20.0), (1, 3): (15, -20.0)})  # averaged: neither holds
     assert verify_solution(P, T, inliers, 0.05, strong_inliers=30).drop == {(0, 2), (1, 3)}

@@ -6,10 +6,11 @@ A pose graph's solution can be wrong in two ways that the synchroniser cannot se
   rotation angle and the translation distance between its measured ``T_ij`` and ``P_i^{-1} P_j``; a pair *holds*
   when both are within ``EDGE_DEG`` degrees and ``EDGE_VOXELS`` voxels. The strong pairs that hold (at least
   ``strong_inliers``) bind scans into *cores*. Two cores (or a core and a lone scan) are joined by the other used
-  pairs between them; the join is *contradicted* when the pairs that hold carry fewer inliers together than the
-  strongest pair that does not: the solution then follows weaker evidence against stronger (on sparse object
-  views, a weak pair 5° off against one 84° off; or nothing holds at all, the synchroniser having averaged
-  contradicting pairs). A scan none of whose pairs holds is the simplest case.
+  pairs between them; the join is *contradicted* when the pairs that hold carry fewer than ``JOIN_MARGIN`` (2)
+  times the inliers of the strongest pair that does not. Two weak pairs that disagree with about the same
+  evidence do not say which is right (on sparse views of the bunny, a pair 5° off with 15 inliers against one 84°
+  off with 19: the solution followed either, depending on the ranking of the pairs). Or nothing holds at all,
+  the synchroniser having averaged contradicting pairs. A scan none of whose pairs holds is the simplest case.
 * **a join that rests on one weak pair**: a *bridge* of the used graph (its only pair between two sides) with
   fewer than ``strong_inliers`` inliers, which no other pair confirms. At the solution every matched pair across
   the bridge implies a pose, and its mutual matches that land within ``2 v`` of each other under it are its
@@ -40,11 +41,13 @@ import numpy as np
 from mdgd_pyg.geometry import geodesic_angle, se3_inverse
 from mdgd_pyg.graph.construction import components
 
-__all__ = ["EDGE_DEG", "EDGE_VOXELS", "EdgeResidual", "Conflict", "Verification", "edge_residuals",
+__all__ = ["EDGE_DEG", "EDGE_VOXELS", "JOIN_MARGIN", "EdgeResidual", "Conflict", "Verification", "edge_residuals",
            "verify_solution"]
 
 Pair = tuple[int, int]
 
+#: a join with a pair that disagrees is kept only when the pairs that agree carry this many times its inliers
+JOIN_MARGIN = 2.0
 #: a used pair holds at the solution when its measured pose is within this rotation (degrees) ...
 EDGE_DEG = 5.0
 #: ... and this many voxels of translation
@@ -133,7 +136,8 @@ class Verification:
                            "split off")
                 continue
             agree = ", ".join(pair(p) for p in sp.agree[:4])
-            why = (f"the solution follows {agree} but disagrees with the stronger {against}" if agree else
+            why = (f"the solution follows {agree} but disagrees with {against}, and neither side has twice the "
+                   "other's inliers" if agree else
                    f"none of them agrees with the solution ({against})")
             out.append(f"the pairs that join {side(sp.side_a)} with {side(sp.side_b)} contradict each other: {why}; "
                        "left out, the two parts are registered separately")
@@ -299,8 +303,8 @@ def _lone_bridges(n: int, poses: np.ndarray, kept: Sequence[Pair], inliers: dict
 
 def _contradicted_joins(n: int, transforms: dict[Pair, np.ndarray], holds: dict[Pair, bool],
                         inliers: dict[Pair, int], strong_inliers: int) -> list[Split]:
-    """The joins between cores (components of the strong pairs that hold) whose agreeing pairs carry fewer inliers
-    than their strongest disagreeing one (module docstring)."""
+    """The joins between cores (components of the strong pairs that hold) whose agreeing pairs carry fewer than
+    ``JOIN_MARGIN`` times the inliers of their strongest disagreeing one (module docstring)."""
     core = components(n, [p for p in transforms if holds[p] and inliers[p] >= strong_inliers])
     links: dict[tuple[int, int], list[Pair]] = {}
     for p in sorted(transforms):
@@ -311,7 +315,7 @@ def _contradicted_joins(n: int, transforms: dict[Pair, np.ndarray], holds: dict[
     for (a, b), pairs in links.items():
         agree = tuple(p for p in pairs if holds[p])
         against = tuple(sorted((p for p in pairs if not holds[p]), key=lambda p: -inliers[p]))
-        if against and sum(inliers[p] for p in agree) < inliers[against[0]]:
+        if against and sum(inliers[p] for p in agree) < JOIN_MARGIN * inliers[against[0]]:
             members = (tuple(np.flatnonzero(core == a).tolist()), tuple(np.flatnonzero(core == b).tolist()))
             out.append(Split(*members, agree, against))
     return out
