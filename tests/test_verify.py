@@ -151,3 +151,9 @@ def test_a_weak_bridge_no_other_pair_confirms_is_left_out_and_a_confirmed_one_st
     ver = verify_solution(P, T, inliers, 0.05, keypoints=kps, matches=matches, min_inliers=10)
     assert [b.bridge for b in ver.bridges] == [(2, 3)] and ver.drop == {(2, 3)}  # (3, 4) stays: their own group
     assert "alone joins" in ver.notes([f"s{k}" for k in range(5)])[0]
+    # a single scan on a weak pair is not judged this way (its other pairs are often too weak to confirm it)
+    P = gt.copy()
+    P[4] = P[3] @ flip @ se3_inverse(P[3]) @ P[4]
+    T = {p: se3_inverse(P[p[0]]) @ P[p[1]] for p in T}
+    inliers[(3, 4)] = 12
+    assert not verify_solution(P, T, inliers, 0.05, keypoints=kps, matches=matches, min_inliers=10).bridges

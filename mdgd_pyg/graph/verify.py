@@ -11,13 +11,13 @@ A pose graph's solution can be wrong in two ways that the synchroniser cannot se
   evidence do not say which is right (on sparse views of the bunny, a pair 5° off with 15 inliers against one 84°
   off with 19: the solution followed either, depending on the ranking of the pairs). Or nothing holds at all,
   the synchroniser having averaged contradicting pairs. A scan none of whose pairs holds is the simplest case.
-* **a join that rests on one weak pair**: a *bridge* of the used graph (its only pair between two sides) with
-  fewer than ``strong_inliers`` inliers, which no other pair confirms. At the solution every matched pair across
-  the bridge implies a pose, and its mutual matches that land within ``2 v`` of each other under it are its
-  *implied inliers*. A right join has others: on the outdoor LiDAR half, the weak pair that joins scans 72-87 to
-  the rest (29 inliers) has 27 other pairs across with 5-64 implied inliers. A chance alignment has none: a pair
-  with 12 inliers that turned two LiDAR scans by 180° had at most 4 across it. A bridge whose other pairs across
-  reach fewer than ``min_inliers`` implied inliers is left out.
+* **a join that rests on one weak pair**: a *bridge* of the used graph (its only pair between two sides of two or more
+  scans each) with fewer than ``strong_inliers`` inliers, which no other pair confirms. At the solution every matched
+  pair across the bridge implies a pose, and its mutual matches that land within ``2 v`` of each other under it are
+  its *implied inliers*. A right join has others: on the outdoor LiDAR half, the weak pair that joins scans 72-87 to
+  the rest (29 inliers) has 27 other pairs across with 5-64 implied inliers. A chance alignment has none: a pair with
+  12 inliers that turned two LiDAR scans by 180° had at most 4 across it. A bridge whose other pairs across reach
+  fewer than ``min_inliers`` implied inliers is left out.
 * **a wrong join that agrees with itself**: a block of scans joined to the rest by pairs that are each plausible
   and consistent with each other (a repeated façade, look-alike rooms), so every residual is small. It shows where
   the solution puts two scans together that were never registered as a pair: one puts surfaces in space the other
@@ -264,7 +264,9 @@ def _lone_bridges(n: int, poses: np.ndarray, kept: Sequence[Pair], inliers: dict
     """The weak bridges of the graph of ``kept`` pairs that no other matched pair across confirms (module
     docstring), left out one at a time, the weakest first: a right pair that hangs on a wrong one (two scans
     turned together) stays, as its own group, once the wrong one is out. A bridge with no other matched pair
-    across has nothing to contradict it and stays."""
+    across has nothing to contradict it and stays, and so does a bridge to a single scan: at 1500 keypoints a
+    generated room's right leaf pair (21 inliers) had at most 6 implied inliers in its scan's other pairs, where
+    a wrong 180° join of two LiDAR scans had 4, too close to tell."""
     import networkx as nx
 
     G = nx.Graph()
@@ -283,6 +285,8 @@ def _lone_bridges(n: int, poses: np.ndarray, kept: Sequence[Pair], inliers: dict
             G.remove_edge(*p)
             side = nx.node_connected_component(G, p[0])
             G.add_edge(*p)
+            if min(len(side), len(comp) - len(side)) < 2:
+                continue  # one scan on a weak pair: its other pairs are often too weak to confirm anything
             others = [q for q in matches
                       if q != p and q[0] in comp and q[1] in comp and (q[0] in side) != (q[1] in side)]
             if not others:
