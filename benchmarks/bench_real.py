@@ -17,7 +17,8 @@ Methods, on the same files (``--methods``):
 * ``overlap-learned``  -- the same with ``overlap="learned"`` (the OverlapNet ranks the pairs);
 * ``hr-irls``          -- the same with ``sync="hr-irls"``;
 * ``sc2``              -- the same with ``sc2="all"`` (the SC² pose competes with RANSAC's in every pair);
-* ``sc2-weak``         -- the same with ``sc2="weak"`` (SC² re-checks the pairs RANSAC left under 30 inliers);
+* ``sc2-off``          -- the same with ``sc2="off"`` (RANSAC alone; ``"weak"``, the re-check of the pairs RANSAC
+  leaves under 30 inliers, is the default since 2026-12-23);
 * ``open3d``           -- Open3D's multiway registration recipe (docs/method.md §14.9, after its tutorial): voxel
   per set (kitchen 5 cm, bunny 3 mm, LiDAR 0.5 m), normals (radius 2v, 30 nn), FPFH (radius 5v, 100 nn),
   ``registration_ransac_based_on_feature_matching`` on every pair (mutual filter, 1.5v, 3 points, edge-length +
@@ -88,10 +89,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # gt_floor, next to th
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 SETS = ("kitchen6", "kitchen20", "bunny", "lidar")
-METHODS = ("default", "overlap-learned", "hr-irls", "sc2", "sc2-weak", "open3d")
+METHODS = ("default", "overlap-learned", "hr-irls", "sc2", "sc2-off", "open3d")
 #: register_scans settings of each mdgd method (on top of paths, cache, progress=False, seed).
 MDGD_METHODS = {"default": {}, "overlap-learned": {"overlap": "learned"}, "hr-irls": {"sync": "hr-irls"},
-                "sc2": {"sc2": "all"}, "sc2-weak": {"sc2": "weak"}}
+                "sc2": {"sc2": "all"}, "sc2-off": {"sc2": "off"}}
 EVERY = range(2, 7)  # every k-th scan, k = 2..6
 MIN_SUBSET = 3  # smaller every-k subsets are left out
 RAND_SUBSETS, RAND_SIZES = 3, (5, 8)  # 3 random subsets of 5..8 scans (capped at the set size)

@@ -65,9 +65,11 @@ class PipelineConfig:
         refine_voxels: the pairwise refinement's ICP correspondence distance, in voxels.
         ransac_iterations, ransac_confidence: RANSAC's stopping rule.
         sc2: second-order spatial compatibility (SC²-PCR, :mod:`mdgd_pyg.frontend.compatibility`, docs/method.md
-            §20) in the pairwise registration: ``"off"``; ``"weak"``: it re-checks a RANSAC pose with fewer than
-            ``3 * min_inliers`` inliers and replaces it when it finds more; ``"all"``: its pose competes with
-            RANSAC's in every pair (about 25 ms a pair).
+            §20) in the pairwise registration: ``"off"``; ``"weak"`` (default): it re-checks a RANSAC pose with fewer
+            than ``3 * min_inliers`` inliers and replaces it when it finds more; ``"all"``: its pose competes with
+            RANSAC's in every pair (about 25 ms a pair). On the real-data suite ``"weak"`` placed one more scan of
+            two sparse LiDAR subsets (``lidar/every2`` 0.64 -> 0.75 of pairs within 2° / 0.3 m, ``lidar/every5``
+            0.67 -> 1.00) and changed nothing else (``benchmarks/results/real.md``).
         prune_voxels, prune_range_voxels: the Pruned rule (LMPR's 5 cm of 20 cm at 2.5 cm voxels, scaled to the
             voxel size; docs/method.md §12.2).
         candidates: which pairs get matched: ``"auto"`` (default): all pairs up to ``AUTO_ALL_PAIRS`` scans, grown
@@ -118,7 +120,7 @@ class PipelineConfig:
     refine_voxels: float = 1.0
     ransac_iterations: int = 50000
     ransac_confidence: float = 0.999
-    sc2: str = "off"
+    sc2: str = "weak"
     prune_voxels: float = 2.0
     prune_range_voxels: float = 8.0
     candidates: int | str = "auto"

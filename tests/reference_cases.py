@@ -63,7 +63,9 @@ def run_case(name: str, **override):
     if made is None:
         return None
     scans, kwargs = made
-    kwargs = {**kwargs, **override}
+    # the references predate the SC² re-check of weak pairs (a measured change of the default: it rescues a weak
+    # bunny pair: 46 edges instead of 47; benchmarks/results/real.md), so they run without it
+    kwargs = {"sc2": "off", **kwargs, **override}
     return register_scans(scans, progress=False, seed=0, **kwargs)
 
 

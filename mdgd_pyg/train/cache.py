@@ -36,7 +36,8 @@ __all__ = ["TRAINING_CONFIG", "cache_tag", "SceneSpec", "SceneCache", "cache_nam
 CACHE_VERSION = 2  # 2: the pipeline's own stages (ICP when config.icp), 1: no ICP
 
 
-TRAINING_CONFIG = PipelineConfig(max_keypoints=2500, progress=False, free_space=0.0)  # training pairs: not measured
+# the training pairs as before the free-space test and the SC² re-check existed
+TRAINING_CONFIG = PipelineConfig(max_keypoints=2500, progress=False, free_space=0.0, sc2="off")
 
 
 def cache_tag(config: PipelineConfig) -> str:

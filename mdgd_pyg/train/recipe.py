@@ -55,9 +55,9 @@ class Recipe:
     val_objects: int = 4
     val_seed: int = 100_000
     n_scans: int | None = None  # None: each scene draws its own (rooms 10-16, objects 8-12)
-    # the networks' training pairs as before the free-space test existed (free_space=0: not measured)
+    # the networks' training pairs as before the free-space test and the SC² re-check existed
     frontend: PipelineConfig = field(default_factory=lambda: PipelineConfig(max_keypoints=3000, progress=False,
-                                                                            free_space=0.0))
+                                                                            free_space=0.0, sc2="off"))
     overlap: OverlapConfig = field(default_factory=OverlapConfig)
     sync: SyncConfig = field(default_factory=lambda: SyncConfig(steps=6000, batch_size=4))
     k: int = 10
@@ -85,7 +85,7 @@ class Recipe:
         """The whole chain in ~2-3 minutes on 2 cores: tiny scenes, few steps (weights are not useful)."""
         return cls(name="quick", train_rooms=3, train_objects=3, val_rooms=1, val_objects=1, n_scans=8,
                    frontend=PipelineConfig(max_keypoints=1500, ransac_iterations=10000, progress=False,
-                                           free_space=0.0),
+                                           free_space=0.0, sc2="off"),
                    overlap=OverlapConfig(steps=300, batch_size=256, val_every=50),
                    sync=SyncConfig(steps=300, batch_size=4, val_every=50), val_graphs_per_scene=2)
 
@@ -96,7 +96,7 @@ class Recipe:
         machine), too few to validate on; at 1500 and 2000 both scenes gave usable graphs there."""
         return cls(name="tiny", train_rooms=0, train_objects=1, val_rooms=0, val_objects=1, n_scans=5,
                    frontend=PipelineConfig(max_keypoints=2000, ransac_iterations=2000, progress=False,
-                                            free_space=0.0),
+                                            free_space=0.0, sc2="off"),
                    overlap=OverlapConfig(steps=20, batch_size=64, val_every=10),
                    sync=SyncConfig(steps=4, batch_size=2, val_every=2), val_graphs_per_scene=1, workers=1)
 
