@@ -135,3 +135,21 @@ def test_a_weak_link_that_passes_the_free_space_test_joins_two_groups():
     regs[(2, 3)] = _reg(15, 0.0)  # 0: too little shared view to judge, no evidence
     assert verify_links(6, RegisteredPairs(regs, flags), list(regs), PipelineConfig(free_space=0.05),
                         0.1).flags[(2, 3)] == "unverified link"
+
+
+def test_of_two_disagreeing_links_the_free_space_test_passed_the_stronger_is_kept():
+    """Two weak links between the same two groups that disagree, each passed by the free-space test (the LiDAR
+    half in *.pcd order: the right one with 29 inliers, one turned by 180 degrees with 20): support ties, and the
+    link with more inliers wins; verify_solution then judges it against the other pairs across."""
+    from mdgd_pyg.config import PipelineConfig
+    from mdgd_pyg.frontend.jobs import PairRegistration
+    from mdgd_pyg.pipeline.stages import RegisteredPairs, verify_links
+
+    strong = [(0, 1), (1, 2), (3, 4), (4, 5)]
+    regs = {p: _reg(100, 0.01) for p in strong}
+    turned = np.diag([-1.0, -1.0, 1.0, 1.0])
+    regs[(0, 3)] = PairRegistration(turned, 0.5, 0.1, 20, True, free_space=0.02)  # listed first, weaker
+    regs[(2, 5)] = _reg(29, 0.04)
+    flags = dict.fromkeys(regs, "")
+    out = verify_links(6, RegisteredPairs(regs, flags), list(regs), PipelineConfig(free_space=0.08), 0.1)
+    assert out.flags[(2, 5)] == "" and out.flags[(0, 3)] == "unverified link"

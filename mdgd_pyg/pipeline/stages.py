@@ -237,7 +237,8 @@ def verify_links(n: int, registered: RegisteredPairs, chosen: Sequence[Pair], co
         agree = (angle <= LINK_AGREE_DEG) & (dist <= LINK_AGREE_VOXELS * voxel_size)
         seen = np.array([_free_space_verified(regs[p], config) for p in pairs])
         support = agree.sum(1) + agree @ seen  # a link the free-space test passed counts as a second view
-        best = int(np.argmax(support))
+        weight = agree @ np.array([regs[p].n_inliers for p in pairs])
+        best = int(np.lexsort((-weight, -support))[0])  # most support; a tie goes to the agreeing inliers
         keep = agree[best] if support[best] >= 2 else np.zeros(len(pairs), dtype=bool)
         for p, k in zip(pairs, keep, strict=True):
             if not k:
