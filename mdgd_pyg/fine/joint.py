@@ -482,6 +482,252 @@ def _fmt_axis(v: np.ndarray) -> str:
     return "(" + ", ".join(f"{x:+.2f}" for x in v) + ")"
 
 
+@dataclass
+class _Run:
+    """What the steps of one :func:`joint_refine` call share: the scans' pyramids and settings, ``(N,)`` arrays of
+    each scan's group, placed / fixed (gauge root) flags and radius, the association threads' pool, and what the
+    levels record: ``touched (N,)`` (moved at some level), ``weak`` (scan -> its held directions) and the counts
+    of accepted and rejected steps."""
+
+    pyramids: Sequence[ScanPyramid]
+    cfg: JointSettings
+    group: np.ndarray
+    placed: np.ndarray
+    fixed: np.ndarray
+    radius: np.ndarray
+    touched: np.ndarray
+    weak: dict
+    pool: object = None
+    accepted: int = 0
+    rejected: int = 0
+
+    @property
+    def n(self) -> int:
+        return len(self.pyramids)
+
+
+def _associate_all(lv: _Level, todo: Sequence[tuple[int, int]], P: np.ndarray, d: float, pool) -> list[_Corr]:
+    """``2 len(todo)`` correspondence sets at the poses ``P (N, 4, 4)``: for each pair ``(a, b)``, ``b``'s sample
+    in ``a``, then ``a``'s in ``b`` (on ``pool``'s threads when given; the same result either way)."""
+    jobs = [(x, y) for a, b in todo for x, y in ((a, b), (b, a))]
+
+    def run(xy):
+        return lv.associate(xy[0], xy[1], P, d)
+
+    return list(pool.map(run, jobs)) if pool is not None else [run(xy) for xy in jobs]
+
+
+def _centre_shift(pyramids: Sequence[ScanPyramid], poses: np.ndarray, placed: np.ndarray):
+    """``(means, shift)``: each scan's centre ``(3,)`` in its frame (finest level), and the ``(4, 4)`` translation
+    that puts the placed scans' world centre at the origin (rotations about a far origin are nearly
+    translations)."""
+    means = [p.points[-1].mean(0) for p in pyramids]
+    centre = np.mean([poses[i, :3, :3] @ means[i] + poses[i, :3, 3] for i in range(len(pyramids))
+                      if placed[i]], axis=0)
+    shift = np.eye(4)
+    shift[:3, 3] = -centre
+    return means, shift
+
+
+def _strongest_pairs(corrs: Sequence[_Corr], max_partners: int) -> list[tuple[int, int]]:
+    """The sorted pairs ``(i, j), i < j`` of ``corrs`` whose correspondences (both directions summed) are among
+    the ``max_partners`` most of one of their scans (:func:`_strongest`)."""
+    count: dict[tuple[int, int], int] = {}
+    for cr in corrs:
+        key = (min(cr.a, cr.b), max(cr.a, cr.b))
+        count[key] = count.get(key, 0) + len(cr.q)
+    pairs = sorted(count)
+    return [p for p, k in zip(pairs, _strongest(pairs, [count[p] for p in pairs], max_partners), strict=True) if k]
+
+
+def _correspondences(run: _Run, lv: _Level, P: np.ndarray, d: float, pairs: list | None):
+    """``(corrs, pairs)``: the correspondences within ``d`` at the poses ``P (N, 4, 4)`` of the pairs with at least
+    ``min_corr`` (and ``min_fraction`` of the sample). ``pairs=None`` (a level's first association): the pairs
+    whose boxes meet, then only the strongest (:func:`_strongest_pairs`), which the level keeps."""
+    cfg = run.cfg
+    todo = lv.pairs(P, run.group, run.placed, d) if pairs is None else pairs
+    corrs = [cr for cr in _associate_all(lv, todo, P, d, run.pool)
+             if len(cr.q) >= max(cfg.min_corr, cfg.min_fraction * len(lv.sample[cr.b]))]
+    if pairs is None and corrs:
+        pairs = _strongest_pairs(corrs, cfg.max_partners)
+        kept = set(pairs)
+        corrs = [cr for cr in corrs if (min(cr.a, cr.b), max(cr.a, cr.b)) in kept]
+    return corrs, pairs
+
+
+def _free_scans(run: _Run, corrs: Sequence[_Corr]) -> np.ndarray:
+    """``(N,)`` bool: the placed scans other than the roots that some correspondence of ``corrs`` touches."""
+    seen = np.zeros(run.n, dtype=bool)
+    for cr in corrs:
+        seen[cr.a] = seen[cr.b] = True
+    return seen & run.placed & ~run.fixed
+
+
+def _hold_degenerate(run: _Run, H: _Hessian, P: np.ndarray, free: np.ndarray, centres: Sequence[np.ndarray]) -> None:
+    """Add to ``H.diag`` the stiff prior on each free scan's weak directions (:func:`_degenerate_prior`, rotations
+    about its centre ``centres[k] (3,)`` placed by ``P (N, 4, 4)``), and record them in ``run.weak``."""
+    for k in np.flatnonzero(free):
+        centre_k = P[k, :3, :3] @ centres[k] + P[k, :3, 3]
+        prior, axes = _degenerate_prior(H.diag[k], centre_k, run.pyramids[k].radius, run.cfg.degenerate)
+        if prior is not None:
+            H.diag[k] += prior
+            run.weak[k] = axes
+
+
+def _damped_step(run: _Run, H: _Hessian, g: np.ndarray, cost: float, stack: _Stack, P: np.ndarray,
+                 free: np.ndarray, lam: float, c: float):
+    """One Levenberg-Marquardt step from ``P (N, 4, 4)``: ``(P_new, lam, step (N, 6))`` for the first damping (from
+    ``lam``, times 10 after each of at most 6 tries) whose step lowers the robust ``cost``; ``(P, lam, None)``
+    when none does. Counts the accepted and rejected steps in ``run``."""
+    for _ in range(6):
+        step = _solve(H, g, free, lam)
+        P_new = _exp_se3(step.reshape(-1, 6)) @ P
+        if _cost(stack, P_new, c) < cost:
+            run.accepted += 1
+            return P_new, max(lam / 3, 1e-7), step
+        run.rejected += 1
+        lam *= 10
+    return P, lam, None
+
+
+def _gauss_newton(run: _Run, stack: _Stack, P: np.ndarray, free: np.ndarray, centres: Sequence[np.ndarray],
+                  lam: float, c: float, tol: float):
+    """Up to ``inner_steps`` damped steps of the ``free`` scans on one association's correspondences ``stack``:
+    ``(P (N, 4, 4), lam, done)``; ``done`` when the first step already failed or moved less than ``tol`` (the
+    level has converged at fresh correspondences)."""
+    for inner in range(run.cfg.inner_steps):
+        H, g, cost = _normal_equations(stack, P, run.n, c)
+        _hold_degenerate(run, H, P, free, centres)
+        P, lam, step = _damped_step(run, H, g, cost, stack, P, free, lam, c)
+        if step is None:  # no step lowers the cost at fresh correspondences: the level is done
+            return P, lam, inner == 0
+        moved = np.maximum(np.linalg.norm(step[:, :3], axis=1) * run.radius, np.linalg.norm(step[:, 3:], axis=1))
+        if moved.max() < tol:  # converged at fresh correspondences (else: associate again)
+            return P, lam, inner == 0
+    return P, lam, False
+
+
+def _refine_level(run: _Run, P: np.ndarray, level: int, s: float, finest: bool, means: Sequence[np.ndarray],
+                  cache: dict) -> np.ndarray:
+    """The poses ``(N, 4, 4)`` after one resolution ``s`` from ``P (N, 4, 4)``: rounds of association and
+    Gauss-Newton steps, Anderson-accelerated, until converged, stalled or out of iterations."""
+    cfg = run.cfg
+    centres = means if finest else [p.points[level].mean(0) for p in run.pyramids]  # for the degenerate test
+    lv = _Level(run.pyramids, level, run.placed, cfg.samples_fine if finest else cfg.samples, cfg.seed,
+                cfg.normal_neighbours, cache if finest else None, pool=run.pool)
+    d, c = cfg.distance * s, cfg.kernel * s
+    lam = 1e-4
+    tol = cfg.tol if finest else cfg.tol_coarse
+    pairs = None
+    # Anderson acceleration: the level's start poses anchor the chart; ``plain`` is the iterate that the
+    # extrapolated ``P`` replaced (taken back if ``P`` fits worse), ``last`` the previous iterate's mean cost.
+    ref, accel, plain, last = P.copy(), _Anderson(cfg.anderson), None, np.inf
+    for _ in range(cfg.iterations_fine if finest else cfg.iterations):
+        corrs, pairs = _correspondences(run, lv, P, d, pairs)
+        if not corrs:
+            break
+        free = _free_scans(run, corrs)
+        if not free.any():
+            break
+        run.touched |= free
+        stack = _Stack(corrs)
+        if cfg.anderson > 0:
+            mean = _cost(stack, P, c) / max(len(stack), 1)
+            if plain is not None and mean > last:  # the extrapolation fits worse: back to the plain iterate
+                P, plain = plain, None
+                accel.reset()
+                continue
+            last, plain, x = mean, None, _chart(P, ref)
+        P, lam, done = _gauss_newton(run, stack, P, free, centres, lam, c, tol * s)
+        if done:
+            break
+        if cfg.anderson > 0:
+            ext = accel.step(x, _chart(P, ref))
+            if ext is not None:  # only this iteration's free scans move (the roots stay exactly put)
+                P, plain = np.where(free[:, None, None], _unchart(ext, ref), P), P
+    return P if plain is None else plain  # an extrapolation not yet checked: keep the plain iterate
+
+
+def _check_corrs(run: _Run, lv: _Level, Q: np.ndarray, d: float) -> dict:
+    """The judging sample's correspondences at the poses ``Q (N, 4, 4)``: ``{(a, b): [b in a, a in b]}`` for the
+    pairs whose boxes meet, with at least ``2 min_corr`` in all and among the strongest of one of their scans."""
+    cfg = run.cfg
+    todo = lv.pairs(Q, run.group, run.placed, d)
+    got = _associate_all(lv, todo, Q, d, run.pool)
+    out = {}
+    for k, (a, b) in enumerate(todo):
+        both = got[2 * k: 2 * k + 2]
+        if sum(len(cr.q) for cr in both) >= 2 * cfg.min_corr:
+            out[(a, b)] = both
+    keys = list(out)
+    keep = _strongest(keys, [sum(len(cr.q) for cr in out[p]) for p in keys], cfg.max_partners)
+    return {p: out[p] for p, k in zip(keys, keep, strict=True) if k}
+
+
+def _undo_if_worse(before: dict, after: dict, P0: np.ndarray, P: np.ndarray, c: float):
+    """``(P, after, notes)``: the refined poses ``P (N, 4, 4)`` and their correspondences, or the global ``P0`` and
+    theirs (with a note) where the mean robust cost per correspondence is higher at ``P`` than at ``P0``."""
+    cost_before = sum(_cost(v, P0, c) for v in before.values())
+    cost_after = sum(_cost(v, P, c) for v in after.values())
+    # Compare on the same footing: per correspondence, over the pairs found at either poses.
+    undone = bool(before) and (cost_after / max(sum(len(cr.q) for v in after.values() for cr in v), 1)
+                               > cost_before / max(sum(len(cr.q) for v in before.values() for cr in v), 1))
+    if not undone:
+        return P, after, []
+    return P0.copy(), before, ["fine registration undone: it raised the finest-level point-to-plane cost "
+                               f"({cost_before:.4g} -> {cost_after:.4g}); the global poses are kept"]
+
+
+def _fine_pairs(run: _Run, lv: _Level, before: dict, after: dict, P0: np.ndarray, P: np.ndarray, d: float,
+                graph_pairs: set | None) -> list[FinePair]:
+    """One :class:`FinePair` per pair of ``after`` (sorted): its overlap, correspondences, and median absolute
+    residual at the global ``P0`` and the final ``P`` (``(N, 4, 4)`` each)."""
+    pairs = []
+    for (a, b), cr in sorted(after.items()):
+        m = min(len(lv.sample[a]), len(lv.sample[b]))
+        nc = sum(len(x.q) for x in cr)
+        bef = before.get((a, b)) or _associate_all(lv, [(a, b)], P0, d, run.pool)
+        pairs.append(FinePair(a, b, float(min(1.0, nc / (2 * max(m, 1)))), int(nc), _median_abs(bef, P0),
+                              _median_abs(cr, P),
+                              bool(graph_pairs and (a, b) in graph_pairs)))
+    return pairs
+
+
+def _moves(poses: np.ndarray, out_poses: np.ndarray, means: Sequence[np.ndarray]):
+    """``(moved (N,), moved_deg (N,))``: how far each scan's centre moved and by how many degrees it turned
+    between ``poses`` and ``out_poses`` ``(N, 4, 4)``."""
+    moved_deg = np.degrees(geodesic_angle(np.asarray(poses, dtype=np.float64)[:, :3, :3], out_poses[:, :3, :3]))
+    moved = np.zeros(len(means))
+    for k, m in enumerate(means):
+        moved[k] = np.linalg.norm((out_poses[k, :3, :3] - poses[k, :3, :3]) @ m + out_poses[k, :3, 3] - poses[k, :3, 3])
+    return moved, moved_deg
+
+
+def _scan_status(run: _Run, pairs: Sequence[FinePair], names: Sequence[str]):
+    """``(status, notes)``: one status string per scan (not placed, root, kept or refined; its held degenerate
+    directions) and the notes on the kept and degenerate scans."""
+    overlapping = np.zeros(run.n, dtype=bool)
+    for p in pairs:
+        overlapping[p.i] = overlapping[p.j] = True
+    status, notes = [], []
+    for k in range(run.n):
+        if not run.placed[k]:
+            status.append("not placed")
+        elif run.fixed[k]:
+            status.append("root")
+        elif not (run.touched[k] and overlapping[k]):
+            status.append("kept: no overlap at the fine resolution")
+            notes.append(f"{names[k]}: no overlap with another scan at the fine resolution; its global pose is kept")
+        else:
+            status.append("refined")
+        if k in run.weak and run.placed[k] and not run.fixed[k]:
+            desc = ", ".join(f"{kind} {_fmt_axis(ax)}" for kind, ax in run.weak[k])
+            status[-1] += f"; degenerate: {desc} held"
+            notes.append(f"{names[k]}: degenerate geometry (a plane or a line?): {desc} is not constrained by the "
+                         "overlaps and was held at the global pose")
+    return status, notes
+
+
 def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Sequence[float], group: np.ndarray,
                  placed: np.ndarray, roots: Sequence[int], names: Sequence[str] | None = None,
                  graph_pairs: set[tuple[int, int]] | None = None,
@@ -506,175 +752,36 @@ def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Seq
     cfg = settings or JointSettings()
     cache = {} if cache is None else cache
     n = len(pyramids)
-    pool = None
+    names = list(names) if names is not None else [f"scan_{k}" for k in range(n)]
+    fixed = np.zeros(n, dtype=bool)
+    fixed[list(roots)] = True
+    run = _Run(pyramids, cfg, np.asarray(group), np.asarray(placed, dtype=bool), fixed,
+               np.array([p.radius for p in pyramids]), np.zeros(n, dtype=bool), {})
     if threads > 1:
         from concurrent.futures import ThreadPoolExecutor
 
-        pool = ThreadPoolExecutor(threads)
-
-    def associate_all(lv, todo, Q, d):
-        jobs = [(x, y) for a, b in todo for x, y in ((a, b), (b, a))]
-
-        def run(xy):
-            return lv.associate(xy[0], xy[1], Q, d)
-
-        return list(pool.map(run, jobs)) if pool is not None else [run(xy) for xy in jobs]
-
-    names = list(names) if names is not None else [f"scan_{k}" for k in range(n)]
-    placed = np.asarray(placed, dtype=bool)
-    group = np.asarray(group)
-    fixed = np.zeros(n, dtype=bool)
-    fixed[list(roots)] = True
-    # Work about the centre of the placed scans: rotations about a far origin are nearly translations.
-    means = [p.points[-1].mean(0) for p in pyramids]  # each scan's centre in its frame
-    centre = np.mean([poses[i, :3, :3] @ means[i] + poses[i, :3, 3] for i in range(n)
-                      if placed[i]], axis=0)
-    shift = np.eye(4)
-    shift[:3, 3] = -centre
-    P0 = shift @ np.asarray(poses, dtype=np.float64)
-    P = P0.copy()
-    radius = np.array([p.radius for p in pyramids])
-    touched = np.zeros(n, dtype=bool)
-    weak: dict[int, list] = {}
-    accepted = rejected = 0
-    for level, s in enumerate(scales):
-        finest = level == len(scales) - 1
-        centres = means if finest else [p.points[level].mean(0) for p in pyramids]  # for the degenerate test
-        lv = _Level(pyramids, level, placed, cfg.samples_fine if finest else cfg.samples, cfg.seed,
-                    cfg.normal_neighbours, cache if finest else None, pool=pool)
-        d, c = cfg.distance * s, cfg.kernel * s
-        lam = 1e-4
-        tol = cfg.tol if finest else cfg.tol_coarse
-        pairs = None
-        # Anderson acceleration: the level's start poses anchor the chart; ``plain`` is the iterate that the
-        # extrapolated ``P`` replaced (taken back if ``P`` fits worse), ``last`` the previous iterate's mean cost.
-        ref, accel, plain, last = P.copy(), _Anderson(cfg.anderson), None, np.inf
-        for it in range(cfg.iterations_fine if finest else cfg.iterations):
-            todo = lv.pairs(P, group, placed, d) if pairs is None else pairs
-            corrs = [cr for cr in associate_all(lv, todo, P, d)
-                     if len(cr.q) >= max(cfg.min_corr, cfg.min_fraction * len(lv.sample[cr.b]))]
-            if not corrs:
-                break
-            if it == 0:  # the level's pairs: those that overlap at its first association, the strongest
-                count: dict[tuple[int, int], int] = {}
-                for cr in corrs:
-                    key = (min(cr.a, cr.b), max(cr.a, cr.b))
-                    count[key] = count.get(key, 0) + len(cr.q)
-                pairs = sorted(count)
-                pairs = [p for p, k in zip(pairs, _strongest(pairs, [count[p] for p in pairs], cfg.max_partners),
-                                           strict=True) if k]
-                kept = set(pairs)
-                corrs = [cr for cr in corrs if (min(cr.a, cr.b), max(cr.a, cr.b)) in kept]
-            seen = np.zeros(n, dtype=bool)
-            for cr in corrs:
-                seen[cr.a] = seen[cr.b] = True
-            free = seen & placed & ~fixed
-            if not free.any():
-                break
-            touched |= free
-            stack = _Stack(corrs)
-            if cfg.anderson > 0:
-                mean = _cost(stack, P, c) / max(len(stack), 1)
-                if plain is not None and mean > last:  # the extrapolation fits worse: back to the plain iterate
-                    P, plain = plain, None
-                    accel.reset()
-                    continue
-                last, plain, x = mean, None, _chart(P, ref)
-            stalled = converged = False
-            for inner in range(cfg.inner_steps):  # Gauss-Newton steps on these correspondences
-                H, g, cost = _normal_equations(stack, P, n, c)
-                for k in np.flatnonzero(free):
-                    centre_k = P[k, :3, :3] @ centres[k] + P[k, :3, 3]
-                    prior, axes = _degenerate_prior(H.diag[k], centre_k, pyramids[k].radius, cfg.degenerate)
-                    if prior is not None:
-                        H.diag[k] += prior
-                        weak[k] = axes
-                for _ in range(6):
-                    step = _solve(H, g, free, lam)
-                    P_new = _exp_se3(step.reshape(-1, 6)) @ P
-                    if _cost(stack, P_new, c) < cost:
-                        P, lam = P_new, max(lam / 3, 1e-7)
-                        accepted += 1
-                        break
-                    rejected += 1
-                    lam *= 10
-                else:
-                    stalled = inner == 0  # no step lowers the cost at fresh correspondences: the level is done
-                    break
-                moved = np.maximum(np.linalg.norm(step[:, :3], axis=1) * radius,
-                                   np.linalg.norm(step[:, 3:], axis=1))
-                if moved.max() < tol * s:
-                    converged = inner == 0  # converged at fresh correspondences (else: associate again)
-                    break
-            if stalled or converged:
-                break
-            if cfg.anderson > 0:
-                ext = accel.step(x, _chart(P, ref))
-                if ext is not None:  # only this iteration's free scans move (the roots stay exactly put)
-                    P, plain = np.where(free[:, None, None], _unchart(ext, ref), P), P
-        if plain is not None:  # the level ended on an extrapolation not yet checked: keep the plain iterate
-            P = plain
-    # The finest level's objective at the global and at the refined poses, with fresh correspondences each.
-    # An independent sample (another seed, the grid shifted by half a cell) judges the result.
-    lv = _Level(pyramids, len(scales) - 1, placed, cfg.check_samples, cfg.seed + 1000, cfg.normal_neighbours, cache,
-                offset=0.5, pool=pool)
-    d, c = cfg.distance * scales[-1], cfg.kernel * scales[-1]
-
-    def final_corrs(Q):
-        todo = lv.pairs(Q, group, placed, d)
-        got = associate_all(lv, todo, Q, d)
-        out = {}
-        for k, (a, b) in enumerate(todo):
-            both = got[2 * k: 2 * k + 2]
-            if sum(len(cr.q) for cr in both) >= 2 * cfg.min_corr:
-                out[(a, b)] = both
-        keys = list(out)
-        keep = _strongest(keys, [sum(len(cr.q) for cr in out[p]) for p in keys], cfg.max_partners)
-        return {p: out[p] for p, k in zip(keys, keep, strict=True) if k}
-
-    before, after = final_corrs(P0), final_corrs(P)
-    notes = []
-    cost_before = sum(_cost(v, P0, c) for v in before.values())
-    cost_after = sum(_cost(v, P, c) for v in after.values())
-    # Compare on the same footing: per correspondence, over the pairs found at either poses.
-    undone = bool(before) and (cost_after / max(sum(len(cr.q) for v in after.values() for cr in v), 1)
-                               > cost_before / max(sum(len(cr.q) for v in before.values() for cr in v), 1))
-    if undone:
-        notes.append("fine registration undone: it raised the finest-level point-to-plane cost "
-                     f"({cost_before:.4g} -> {cost_after:.4g}); the global poses are kept")
-        P, after = P0.copy(), before
-    out_poses = np.linalg.solve(shift, P)
-    pairs = []
-    for (a, b), cr in sorted(after.items()):
-        m = min(len(lv.sample[a]), len(lv.sample[b]))
-        nc = sum(len(x.q) for x in cr)
-        bef = before.get((a, b)) or associate_all(lv, [(a, b)], P0, d)
-        pairs.append(FinePair(a, b, float(min(1.0, nc / (2 * max(m, 1)))), int(nc), _median_abs(bef, P0),
-                              _median_abs(cr, P),
-                              bool(graph_pairs and (a, b) in graph_pairs)))
-    status, moved = [], np.zeros(n)
-    moved_deg = np.degrees(geodesic_angle(np.asarray(poses, dtype=np.float64)[:, :3, :3], out_poses[:, :3, :3]))
-    overlapping = np.zeros(n, dtype=bool)
-    for p in pairs:
-        overlapping[p.i] = overlapping[p.j] = True
-    for k in range(n):
-        m = means[k]
-        moved[k] = np.linalg.norm((out_poses[k, :3, :3] - poses[k, :3, :3]) @ m + out_poses[k, :3, 3] - poses[k, :3, 3])
-        if not placed[k]:
-            status.append("not placed")
-        elif fixed[k]:
-            status.append("root")
-        elif not (touched[k] and overlapping[k]):
-            status.append("kept: no overlap at the fine resolution")
-            notes.append(f"{names[k]}: no overlap with another scan at the fine resolution; its global pose is kept")
-        else:
-            status.append("refined")
-        if k in weak and placed[k] and not fixed[k]:
-            desc = ", ".join(f"{kind} {_fmt_axis(ax)}" for kind, ax in weak[k])
-            status[-1] += f"; degenerate: {desc} held"
-            notes.append(f"{names[k]}: degenerate geometry (a plane or a line?): {desc} is not constrained by the "
-                         "overlaps and was held at the global pose")
-    if pool is not None:
-        pool.shutdown()
+        run.pool = ThreadPoolExecutor(threads)
+    try:
+        # Work about the centre of the placed scans: rotations about a far origin are nearly translations.
+        means, shift = _centre_shift(pyramids, poses, run.placed)
+        P0 = shift @ np.asarray(poses, dtype=np.float64)
+        P = P0.copy()
+        for level, s in enumerate(scales):
+            P = _refine_level(run, P, level, s, level == len(scales) - 1, means, cache)
+        # The finest level's objective at the global and at the refined poses, with fresh correspondences each.
+        # An independent sample (another seed, the grid shifted by half a cell) judges the result.
+        lv = _Level(pyramids, len(scales) - 1, run.placed, cfg.check_samples, cfg.seed + 1000, cfg.normal_neighbours,
+                    cache, offset=0.5, pool=run.pool)
+        d, c = cfg.distance * scales[-1], cfg.kernel * scales[-1]
+        before, after = _check_corrs(run, lv, P0, d), _check_corrs(run, lv, P, d)
+        P, after, notes = _undo_if_worse(before, after, P0, P, c)
+        out_poses = np.linalg.solve(shift, P)
+        pairs = _fine_pairs(run, lv, before, after, P0, P, d, graph_pairs)
+    finally:
+        if run.pool is not None:
+            run.pool.shutdown()
+    moved, moved_deg = _moves(poses, out_poses, means)
+    status, scan_notes = _scan_status(run, pairs, names)
     return FineResult(mode="joint", poses=out_poses, moved_deg=moved_deg, moved=moved, status=status, pairs=pairs,
-                      scales=tuple(float(s) for s in scales), iterations=accepted, rejected=rejected, notes=notes)
+                      scales=tuple(float(s) for s in scales), iterations=run.accepted, rejected=run.rejected,
+                      notes=notes + scan_notes)
