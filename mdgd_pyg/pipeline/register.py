@@ -31,7 +31,7 @@ import time
 import warnings
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -188,6 +188,175 @@ def _ground_truth(gt) -> np.ndarray | None:
     return gt
 
 
+def _settle(scans: Sequence[Any], config: PipelineConfig | None, settings: dict, names, features, viewpoints, cache,
+            ground_truth):
+    """``(config, cache, viewpoints, ground_truth)`` checked before any work: ``config`` with ``settings`` applied,
+    a folder made a :class:`~mdgd_pyg.frontend.cache.JobCache`, ``"origin"`` made one ``(3,)`` zero viewpoint per
+    scan, the ground truth ``(N, 4, 4)`` float64 (or ``None``)."""
+    config = (config or PipelineConfig()).replace(**settings)
+    if cache is not None and not hasattr(cache, "get"):
+        from mdgd_pyg.frontend.cache import JobCache
+
+        cache = JobCache(cache)
+    if isinstance(viewpoints, str):
+        if viewpoints != "origin":
+            raise ValueError(f"viewpoints must be 'origin', None or one position per scan, got {viewpoints!r}")
+        viewpoints = [np.zeros(3)] * len(scans)
+    _check(scans, config, names=names, features=features, viewpoints=viewpoints, ground_truth=ground_truth)
+    if config.free_space != "auto" and config.free_space > 0 and (viewpoints is None or features is not None):
+        raise ValueError("free_space needs each scan's sensor position: leave viewpoints='origin' (scans in sensor "
+                         "coordinates) or give one per scan, and let the pipeline compute the features; or set "
+                         "free_space=0")
+    return config, cache, viewpoints, _ground_truth(ground_truth)
+
+
+@dataclass(frozen=True)
+class _Matched:
+    """The front end's outputs for the ``N`` scans with features: the candidate pairs (grown ones included), their
+    ``Matches`` and ``PairStatistics``, the ``(N, N)`` overlap ``score`` and ``conf_score``, the chosen pairs and
+    their ``RegisteredPairs``."""
+
+    candidates: list
+    matches: dict
+    stats: Any
+    score: np.ndarray
+    conf_score: np.ndarray
+    chosen: list
+    registered: Any
+
+
+def _match_and_register(feats, voxel: float, keys, config: PipelineConfig, executor, cache,
+                        times: _StageTimes) -> _Matched:
+    """Stages candidates, matching, overlap, graph and pairwise on the ``N`` scans' features (each timed)."""
+    from mdgd_pyg.frontend.stages import match_scene_pairs
+    from mdgd_pyg.pipeline import stages
+
+    with times("candidates"):
+        candidates, grow = stages.candidate_pairs(feats, config, voxel, executor)
+    with times("matching"):
+        matches, stats = match_scene_pairs(feats, candidates, voxel, config, executor, cache, keys, grow=grow)
+        candidates = list(matches)  # grown: the seeds and what grew from them
+    with times("overlap"):
+        score, conf_score = stages.overlap_scores(stats, feats, config)
+    with times("graph"):
+        chosen = stages.choose_pairs(score, candidates, config)
+    with times("pairwise"):
+        registered = stages.register_pairs(feats, matches, chosen, score, voxel, config, executor, cache, keys)
+    return _Matched(candidates, matches, stats, score, conf_score, chosen, registered)
+
+
+@dataclass(frozen=True)
+class _Synced:
+    """The global stage's state: the used pairs, their ``T_ij`` (``(4, 4)`` by pair), the ``PoseGraph``, the
+    ``(N, 4, 4)`` synchronised poses and the ``RegisteredPairs`` (flags updated by the verification)."""
+
+    used: list
+    transforms: dict
+    graph: Any
+    poses: np.ndarray
+    registered: Any
+
+
+def _resync(n: int, used, transforms, registered, m: _Matched, voxel: float, config: PipelineConfig) -> _Synced:
+    """The pose graph of ``used`` with ``transforms`` rebuilt and synchronised again (``(N, 4, 4)`` poses)."""
+    from mdgd_pyg.pipeline import stages
+
+    graph = stages.pose_graph(n, used, transforms, registered, m.score, m.conf_score, voxel, config)
+    return _Synced(used, transforms, graph, stages.synchronise(graph, config), registered)
+
+
+def _global_poses(n: int, m: _Matched, voxel: float, config: PipelineConfig, times: _StageTimes) -> _Synced:
+    """Stages init (the pose graph of the usable pairs) and sync (``(N, 4, 4)`` poses), each timed; raises
+    :class:`GraphError` when no chosen pair registered."""
+    from mdgd_pyg.pipeline import stages
+
+    with times("init"):
+        used = m.registered.used(m.chosen)
+        if not used:
+            raise GraphError(
+                f"none of the {len(m.registered.registrations)} registered pairs succeeded: the scans do not overlap, "
+                f"or the voxel size ({voxel:g}) does not suit them; try --voxel-size or --graph full"
+            )
+        transforms = {p: m.registered.registrations[p].T for p in used}
+        graph = stages.pose_graph(n, used, transforms, m.registered, m.score, m.conf_score, voxel, config)
+    with times("sync"):
+        poses = stages.synchronise(graph, config)
+    return _Synced(used, transforms, graph, poses, m.registered)
+
+
+def _refine_pairs(g: _Synced, feats, m: _Matched, voxel: float, config: PipelineConfig, executor,
+                  times: _StageTimes) -> _Synced:
+    """Stage refine (``fine="pairwise"``): up to ``config.refine`` rounds of ICP of the used pairs from the poses,
+    each followed by synchronising again."""
+    from mdgd_pyg.pipeline import stages
+
+    with times("refine"):
+        for _ in range(config.refine):
+            refined = stages.refine_pairs(feats, g.used, g.poses, voxel, config, executor)
+            if not refined:
+                break
+            g = _resync(len(feats), g.used, {**g.transforms, **refined}, g.registered, m, voxel, config)
+    return g
+
+
+def _verify(g: _Synced, feats, m: _Matched, voxel: float, config: PipelineConfig, names,
+            times: _StageTimes) -> tuple[_Synced, list[str]]:
+    """Stage verify: ``(state, notes)``; what the scans contradict is split off and the rest synchronised again
+    (unless that would leave no pair)."""
+    from mdgd_pyg.pipeline import stages
+
+    with times("verify"):
+        check = stages.verify(feats, g.poses, g.used, g.transforms, g.registered, voxel, config, m.matches)
+        notes = check.notes(names)
+        if check.drop and len(check.drop) < len(g.used):
+            used = [p for p in g.used if p not in check.drop]
+            g = _resync(len(feats), used, g.transforms, _dropped(g.registered, check), m, voxel, config)
+    return g, notes
+
+
+def _fine_stage(inputs, poses: np.ndarray, voxel: float, spacing, component: np.ndarray, placed: np.ndarray,
+                used, config: PipelineConfig, executor, given: bool, ground_truth, times: _StageTimes):
+    """Stages fine (``fine="joint"``) and quality, each timed: ``(fine result or None, poses (N, 4, 4), quality,
+    notes of a skipped stage)``. Each group is refined at its own scans' resolution, or all at the voxel given
+    (``given``: the caller's voxel size or features'); a file changed since it was read skips the stage."""
+    from mdgd_pyg.pipeline import stages
+
+    res = stages.group_resolutions(component, placed, inputs.voxels, inputs.spacings,
+                                   (voxel, spacing) if given else None)
+    try:
+        with times("fine"):
+            fine, clouds = stages.fine_joint(inputs.sources, poses, voxel, component, placed, inputs.names,
+                                             used, config, executor, spacing, res)
+    except ScanReadError as err:  # a file changed or vanished since it was read: keep the global poses
+        return None, poses, {}, [f"fine stage skipped, the poses are the global stage's: {err}"]
+    with times("quality"):  # the merged cloud's crispness: a measurement of the result, not registration
+        gt = None if ground_truth is None else ground_truth[inputs.kept]
+        fine = stages.fine_quality(fine, clouds, poses, voxel if res is None else res[min(res)][0],
+                                   component, placed, config, gt)
+        quality = {"crispness": fine.crispness_after}
+        if fine.crispness_gt:
+            quality["crispness_gt"] = fine.crispness_gt
+    return fine, fine.poses, quality, []
+
+
+def _result(scans, inputs, feats, voxel: float, config: PipelineConfig, cache, m: _Matched, g: _Synced,
+            poses: np.ndarray, placed: np.ndarray, component: np.ndarray, fine, quality: dict, notes: list[str],
+            times: _StageTimes) -> RegistrationResult:
+    """The :class:`RegistrationResult` of the stages' outputs (``poses (N, 4, 4)``, ``notes`` the warnings)."""
+    return RegistrationResult(
+        names=inputs.names, poses=poses, placed=placed, component=component,
+        pairs=_records(m.candidates, m.stats, m.score, m.chosen, g.registered, g.transforms),
+        edges=g.graph.edge_index.numpy().copy(), times=dict(times), graph=g.graph,
+        points=[np.asarray(f.points if getattr(f, "points", None) is not None else f.keypoints) for f in feats],
+        voxel_size=float(voxel), scale=float(g.graph.scale.item()), overlap=m.score, skipped=inputs.skipped,
+        warnings=notes, config=config,
+        sources=[str(Path(scans[k]).expanduser().resolve()) if isinstance(scans[k], (str, Path)) else None
+                 for k in inputs.kept],
+        cache_dir=None if cache is None else str(Path(cache.root).resolve()), fine=fine, quality=quality,
+        free_space=_free_space_record(g.registered.free_space),
+    )  # fmt: skip
+
+
 def register_scans(
     scans: Sequence[Any],
     config: PipelineConfig | None = None,
@@ -233,25 +402,12 @@ def register_scans(
         ScanReadError: fewer than two usable scans (or any bad scan with ``on_bad_input="raise"``).
         GraphError: an unknown synchroniser, or no pair could be registered at all.
     """
-    from mdgd_pyg.frontend.stages import match_scene_pairs
+    # Every warning is issued here (_warn's stacklevel names the caller's line), in the order the stages find them.
     from mdgd_pyg.pipeline import stages
     from mdgd_pyg.pipeline.inputs import read_inputs
 
-    config = (config or PipelineConfig()).replace(**settings)
-    if cache is not None and not hasattr(cache, "get"):
-        from mdgd_pyg.frontend.cache import JobCache
-
-        cache = JobCache(cache)
-    if isinstance(viewpoints, str):
-        if viewpoints != "origin":
-            raise ValueError(f"viewpoints must be 'origin', None or one position per scan, got {viewpoints!r}")
-        viewpoints = [np.zeros(3)] * len(scans)
-    _check(scans, config, names=names, features=features, viewpoints=viewpoints, ground_truth=ground_truth)
-    if config.free_space != "auto" and config.free_space > 0 and (viewpoints is None or features is not None):
-        raise ValueError("free_space needs each scan's sensor position: leave viewpoints='origin' (scans in sensor "
-                         "coordinates) or give one per scan, and let the pipeline compute the features; or set "
-                         "free_space=0")
-    ground_truth = _ground_truth(ground_truth)
+    config, cache, viewpoints, ground_truth = _settle(scans, config, settings, names, features, viewpoints, cache,
+                                                      ground_truth)
     times, t_all = _StageTimes(), time.perf_counter()
     if config.sync == "mdgd":  # the network builds while the scans are read (a one-off 0.3 s per process)
         from mdgd_pyg.sync.learned import preload_default_sync_model
@@ -267,89 +423,27 @@ def register_scans(
                                                                cache)
         _warn(notes)
     n = len(feats)
-    with times("candidates"):
-        candidates, grow = stages.candidate_pairs(feats, config, voxel, executor)
-    with times("matching"):
-        matches, stats = match_scene_pairs(feats, candidates, voxel, config, executor, cache, keys, grow=grow)
-        candidates = list(matches)  # grown: the seeds and what grew from them
-    with times("overlap"):
-        score, conf_score = stages.overlap_scores(stats, feats, config)
-    with times("graph"):
-        chosen = stages.choose_pairs(score, candidates, config)
-    with times("pairwise"):
-        registered = stages.register_pairs(feats, matches, chosen, score, voxel, config, executor, cache, keys)
-    link_notes = _link_notes(inputs.names, registered)
+    m = _match_and_register(feats, voxel, keys, config, executor, cache, times)
+    link_notes = _link_notes(inputs.names, m.registered)
     _warn(link_notes)
-    with times("init"):
-        used = registered.used(chosen)
-        if not used:
-            raise GraphError(
-                f"none of the {len(registered.registrations)} registered pairs succeeded: the scans do not overlap, "
-                f"or the voxel size ({voxel:g}) does not suit them; try --voxel-size or --graph full"
-            )
-        transforms = {p: registered.registrations[p].T for p in used}
-        graph = stages.pose_graph(n, used, transforms, registered, score, conf_score, voxel, config)
-    with times("sync"):
-        poses = stages.synchronise(graph, config)
+    g = _global_poses(n, m, voxel, config, times)
     if config.fine == "pairwise" and config.refine > 0:
-        with times("refine"):
-            for _ in range(config.refine):
-                refined = stages.refine_pairs(feats, used, poses, voxel, config, executor)
-                if not refined:
-                    break
-                transforms = {**transforms, **refined}
-                graph = stages.pose_graph(n, used, transforms, registered, score, conf_score, voxel, config)
-                poses = stages.synchronise(graph, config)
-    with times("verify"):  # split off what the scans contradict, then synchronise what is left again
-        check = stages.verify(feats, poses, used, transforms, registered, voxel, config, matches)
-        verify_notes = check.notes(inputs.names)
-        if check.drop and len(check.drop) < len(used):
-            used = [p for p in used if p not in check.drop]
-            registered = _dropped(registered, check)
-            graph = stages.pose_graph(n, used, transforms, registered, score, conf_score, voxel, config)
-            poses = stages.synchronise(graph, config)
+        g = _refine_pairs(g, feats, m, voxel, config, executor, times)
+    g, verify_notes = _verify(g, feats, m, voxel, config, inputs.names, times)
     _warn(verify_notes)
-    component = stages.components(n, used)
+    component = stages.components(n, g.used)
     placed = np.bincount(component, minlength=n)[component] >= 2
+    poses = g.poses
     poses[~placed] = np.eye(4)
-    fine, quality, fine_skipped = None, {}, []
+    fine, quality, fine_notes = None, {}, []
     if config.fine == "joint":
-        # each group on its own, at its own scans' resolution (a folder of an object and a room), or all at the
-        # voxel the caller gave (or the given features')
-        given = config.voxel_size is not None or features is not None
-        res = stages.group_resolutions(component, placed, inputs.voxels, inputs.spacings,
-                                       (voxel, spacing) if given else None)
-        try:
-            with times("fine"):
-                fine, clouds = stages.fine_joint(inputs.sources, poses, voxel, component, placed, inputs.names,
-                                                 used, config, executor, spacing, res)
-        except ScanReadError as err:  # a file changed or vanished since it was read: keep the global poses
-            fine, fine_skipped = None, [f"fine stage skipped, the poses are the global stage's: {err}"]
-            _warn(fine_skipped)
-        else:
-            with times("quality"):  # the merged cloud's crispness: a measurement of the result, not registration
-                gt = None if ground_truth is None else ground_truth[inputs.kept]
-                fine = stages.fine_quality(fine, clouds, poses, voxel if res is None else res[min(res)][0],
-                                           component, placed, config, gt)
-                poses = fine.poses
-                quality = {"crispness": fine.crispness_after}
-                if fine.crispness_gt:
-                    quality["crispness_gt"] = fine.crispness_gt
-            _warn(fine.notes)
+        fine, poses, quality, fine_notes = _fine_stage(inputs, poses, voxel, spacing, component, placed, g.used, config,
+                                                       executor, config.voxel_size is not None or features is not None,
+                                                       ground_truth, times)
+        _warn(fine.notes if fine else fine_notes)
     times["total"] = time.perf_counter() - t_all
     group_notes = _group_notes(inputs.names, placed, component)
     _warn(group_notes)
-    return RegistrationResult(
-        names=inputs.names, poses=poses, placed=placed, component=component,
-        pairs=_records(candidates, stats, score, chosen, registered, transforms),
-        edges=graph.edge_index.numpy().copy(), times=dict(times), graph=graph,
-        points=[np.asarray(f.points if getattr(f, "points", None) is not None else f.keypoints) for f in feats],
-        voxel_size=float(voxel), scale=float(graph.scale.item()), overlap=score, skipped=inputs.skipped,
-        warnings=[*inputs.notes, *notes, *link_notes, *verify_notes, *group_notes,
-                  *(fine.notes if fine else fine_skipped)],
-        config=config,
-        sources=[str(Path(scans[k]).expanduser().resolve()) if isinstance(scans[k], (str, Path)) else None
-                 for k in inputs.kept],
-        cache_dir=None if cache is None else str(Path(cache.root).resolve()), fine=fine, quality=quality,
-        free_space=_free_space_record(registered.free_space),
-    )  # fmt: skip
+    return _result(scans, inputs, feats, voxel, config, cache, m, g, poses, placed, component, fine, quality,
+                   [*inputs.notes, *notes, *link_notes, *verify_notes, *group_notes,
+                    *(fine.notes if fine else fine_notes)], times)
