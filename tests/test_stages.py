@@ -125,14 +125,14 @@ def test_map_jobs_on_threads_keeps_order_and_thread_settings():
 def test_map_jobs_on_threads_trims_the_heap_as_it_goes(monkeypatch):
     """A long map on threads gives the heap back every ``TRIM_EVERY`` jobs, as one run job by job does, not only at
     its end (matching a folder's thousand pairs here would otherwise keep their freed score blocks resident)."""
-    from mdgd_pyg.frontend import stages
+    from mdgd_pyg.frontend import jobmap
 
     calls = []
-    monkeypatch.setattr(stages, "release_memory", lambda: calls.append(1))
-    items = [(k,) for k in range(3 * stages.TRIM_EVERY)]
+    monkeypatch.setattr(jobmap, "release_memory", lambda: calls.append(1))
+    items = [(k,) for k in range(3 * jobmap.TRIM_EVERY)]
     for threads in (1, 2):
         calls.clear()
-        assert [r[0] for r in stages.map_jobs(_thread_settings_job, items, threads=threads)] == [k * k for k in
+        assert [r[0] for r in jobmap.map_jobs(_thread_settings_job, items, threads=threads)] == [k * k for k in
                                                                                                  range(len(items))]
         assert len(calls) == 3 + 1, threads  # every TRIM_EVERY jobs, and at the end
 

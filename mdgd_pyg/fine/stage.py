@@ -88,7 +88,7 @@ def _pyramids(points: Sequence[ScanSource], scales: tuple[float, ...], threads: 
     normal estimation holds it, so there every core serves one job at a time: the 36 turntable views' pyramids took
     1.5 s instead of 2.3 s with one Open3D thread per job (the kitchen's 0.32 s instead of 0.34-0.38 s; the same
     clouds and normals, which do not depend on the thread count)."""
-    from mdgd_pyg.frontend.stages import map_jobs, thread_split
+    from mdgd_pyg.frontend.jobmap import map_jobs, thread_split
 
     pool, _ = thread_split(threads, executor)
     return map_jobs(pyramid_job, [(p, scales, MAX_POINTS, threads, normals, neighbours) for p in points], executor,
@@ -138,7 +138,7 @@ def refine_groups(points: Sequence[ScanSource], poses: np.ndarray, resolutions: 
     (status ``not placed``)."""
     import threading
 
-    from mdgd_pyg.frontend.stages import progress_bar, release_memory
+    from mdgd_pyg.frontend.jobmap import progress_bar, release_memory
 
     n = len(points)
     group = np.asarray(group)

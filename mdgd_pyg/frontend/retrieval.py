@@ -142,8 +142,8 @@ def screen_scores(features: Sequence[ScanFeatures], pairs: Sequence[tuple[int, i
     """``(N, N)`` symmetric screen score of ``pairs`` ``(i, j)``: all of scan i's keypoints against ``size`` of scan
     j's (:func:`~mdgd_pyg.frontend.matching.count_overlap_score` of those matches; 0 for pairs not screened), one
     job per scan i on ``executor`` when given, else on ``threads`` threads here."""
+    from mdgd_pyg.frontend.jobmap import map_jobs
     from mdgd_pyg.frontend.matching import count_overlap_score
-    from mdgd_pyg.frontend.stages import map_jobs
 
     n = len(features)
     # seeded by the scan's own keypoints, not its index: a scan gets the same sample in any folder (--resume)

@@ -188,7 +188,7 @@ def read_inputs(scans: Sequence[Any], names: Sequence[str] | None, on_bad_input:
     """Read and validate the inputs (see the module docstring), each by a :func:`read_job` (files on ``executor``
     when given; ``measure``: also their voxel sizes and spacings, on ``threads`` threads each);
     :meth:`ScanInputs.check_enough` says whether enough of them are usable."""
-    from mdgd_pyg.frontend.stages import map_jobs, thread_split
+    from mdgd_pyg.frontend.jobmap import map_jobs, thread_split
 
     names = list(names) if names is not None else default_names(scans)
     out = ScanInputs([], [], [], [])

@@ -17,9 +17,10 @@ import torch
 from mdgd_pyg.config import PipelineConfig
 from mdgd_pyg.errors import ScanReadError
 from mdgd_pyg.frontend.descriptors import ScanFeatures
+from mdgd_pyg.frontend.jobmap import map_jobs
 from mdgd_pyg.frontend.jobs import PairRegistration, icp_job
 from mdgd_pyg.frontend.matching import Matches
-from mdgd_pyg.frontend.stages import Pair, PairStatistics, map_jobs, register_scene_pairs
+from mdgd_pyg.frontend.stages import Pair, PairStatistics, register_scene_pairs
 from mdgd_pyg.geometry import geodesic_angle, se3_inverse
 from mdgd_pyg.graph.construction import components, k_eff
 
