@@ -3,7 +3,7 @@ r"""``report.html``: one self-contained page (opens from disk, no server) to loo
 What is on it:
 
 * an interactive 3D view (plotly) of the merged cloud of the largest group, one trace per scan (the legend toggles
-  scans), coloured by scan (:func:`mdgd_pyg.report.scan_colors`) or, with the button above the view, by residual
+  scans), coloured by scan (:func:`mdgd_pyg.report_colors.scan_colors`) or, with the button above the view, by residual
   (each point's point-to-plane distance to the nearest other scan; grey: no other scan near);
 * the pose graph over it: a line between the world centroids of the two scans of each edge of ``result.edges``,
   coloured by the pair's ICR (hover an edge's midpoint for its numbers);
@@ -29,6 +29,8 @@ import math
 from pathlib import Path
 
 import numpy as np
+
+from mdgd_pyg.report_colors import scan_colors
 
 __all__ = ["write_html", "HTML_MAX_POINTS", "shown_points"]
 
@@ -135,8 +137,6 @@ def _edges(result) -> list[tuple[int, int]]:
 
 def _figure(result, shown: dict) -> dict:
     """The plotly figure as a plain dict (arrays already typed-array specs)."""
-    from mdgd_pyg.report import scan_colors
-
     cols = scan_colors(result.num_scans)
     names = result.names
     scans, unit = shown["scans"], "scan units"

@@ -21,7 +21,7 @@ FLOORS = {
     "sync": 6,
     "train": 7,
     "pipeline": 8,
-    "report": 9, "report_html": 9, "commands": 9, "cli": 9, "__init__": 9,
+    "report": 9, "report_colors": 9, "report_html": 9, "commands": 9, "cli": 9, "__init__": 9,
 }  # fmt: skip
 
 
