@@ -113,7 +113,7 @@ def test_the_pipeline_setting_reaches_every_pair_registration():
 
     kp_a, kp_b, m, T, _ = _synthetic(30, 1470, seed=4)
     feats = [ScanFeatures(kp, np.zeros((len(kp), 33), np.float32), 0.005) for kp in (kp_a, kp_b)]
-    config = PipelineConfig(progress=False, ransac_iterations=200, icp=False, free_space=0.0)
+    config = PipelineConfig(progress=False, ransac_iterations=200, icp=False, free_space=0.0, sc2="off")
     off = register_scene_pairs(feats, {(0, 1): m}, [(0, 1)], 0.005, config)[(0, 1)]
     on = register_scene_pairs(feats, {(0, 1): m}, [(0, 1)], 0.005, config.replace(sc2="all"))[(0, 1)]
     weak = register_scene_pairs(feats, {(0, 1): m}, [(0, 1)], 0.005, config.replace(sc2="weak"))[(0, 1)]
