@@ -17,7 +17,7 @@ import torch
 from mdgd_pyg.errors import FormatError
 
 __all__ = ["WEIGHTS_DIR", "load_pretrained", "load_overlap_net", "load_sync_net", "predict_overlap", "provenance",
-           "default_overlap_net", "set_default_overlap_net"]
+           "default_overlap_net", "set_default_overlap_net", "measurement_model"]
 
 WEIGHTS_DIR = Path(__file__).resolve().parent
 
@@ -105,3 +105,14 @@ def provenance(directory: str | Path | None = None) -> dict:
         return json.loads(p.read_text())
     except (OSError, ValueError) as err:
         raise FormatError(f"{p}: cannot read provenance ({err})") from err
+
+
+def measurement_model(directory: str | Path | None = None) -> dict:
+    """The ``measurement_model.json`` next to the weights, parsed (its format: :mod:`mdgd_pyg.train.measurement_model`;
+    the learned synchroniser's confidence fallback reads its rows, :mod:`mdgd_pyg.sync.confidence`)."""
+    p = (Path(directory) if directory is not None else WEIGHTS_DIR) / "measurement_model.json"
+    try:
+        return json.loads(p.read_text())
+    except (OSError, ValueError) as err:
+        raise FormatError(f"{p}: cannot read the measurement model ({err}); make it with 'mdgd train overlap'") \
+            from err
