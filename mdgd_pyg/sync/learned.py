@@ -3,8 +3,11 @@ r"""The learned synchroniser (MDGD's MotionSyncNet) as method ``"mdgd"`` of :fun
 Per connected component (split and gauge-fixed by :func:`~mdgd_pyg.sync.api.synchronize_components`, like every
 classical method) the network is fed the component's sub-graph:
 
-* ``edge_conf (E, 3)`` ``[overlap, ICR, IPR]``: required (the front end / measurement model provides it);
-  columns listed in ``drop_conf`` are zeroed (the paper's "w/o IPR" / "w/o ICR" ablations);
+* ``edge_conf (E, 3)`` ``[overlap, ICR, IPR]``: the front end / measurement model provides it; columns listed in
+  ``drop_conf`` are zeroed (the paper's "w/o IPR" / "w/o ICR" ablations). ``confidence`` says where it comes from:
+  ``"given"`` (default: ``graph.edge_conf``, an error without it), ``"info"`` (derived from the information matrices
+  ``graph.edge_info``, e.g. of a g2o / TORO file), ``"constant"`` (the same for every edge), or ``"auto"`` (given if
+  present, else info if present, else constant); the fallbacks are :mod:`mdgd_pyg.sync.confidence`;
 * ``init_pose`` / ``node_conf``: the graph's own spanning-tree initialisation when it covers the component
   (one tree root inside it, every tree parent inside it), otherwise
   :func:`~mdgd_pyg.graph.spanning_tree.spanning_tree_init` on the component's edges;
@@ -40,10 +43,11 @@ from mdgd_pyg.errors import GraphError
 from mdgd_pyg.geometry import make_se3, project_to_so3
 from mdgd_pyg.graph.construction import translation_scale as derive_scale  # the scale rule, re-exported
 from mdgd_pyg.sync.api import graph_value, register_method, synchronize_components
+from mdgd_pyg.sync.confidence import CONFIDENCE_MODES, constant_edge_conf, edge_conf_from_info
 from mdgd_pyg.sync.problem import SyncOutput, SyncProblem
 
 __all__ = ["learned_synchronize", "default_sync_model", "preload_default_sync_model", "set_default_sync_model",
-           "derive_scale", "component_graph"]
+           "derive_scale", "component_graph", "resolve_confidence"]
 
 _DEFAULT_MODEL: dict[str, torch.nn.Module] = {}
 _LOADING = threading.Lock()  # one load at a time: a caller waits for a load already under way
@@ -108,16 +112,43 @@ def _tree_slice(graph, nodes: np.ndarray) -> tuple[Tensor, Tensor, int] | None:
     return init[idx].double(), conf[idx].double(), int(roots[0])
 
 
-def component_graph(prob: SyncProblem, drop_conf: Sequence[str] = ()) -> PoseGraph:
-    """The network input of one component: a float64 :class:`PoseGraph` with local node ids, ``edge_conf``,
-    ``init_pose``, ``node_conf``, ``root`` and ``scale`` (module docstring)."""
+def resolve_confidence(prob: SyncProblem, confidence: str = "given") -> str:
+    """The confidence source ``"given"``, ``"info"`` or ``"constant"`` that ``confidence`` means for ``prob``
+    (``"auto"``: given if the graph has ``edge_conf``, else info if it has ``edge_info``, else constant)."""
+    if confidence not in CONFIDENCE_MODES:
+        raise ValueError(f"confidence must be one of {CONFIDENCE_MODES}, not {confidence!r}")
+    if confidence != "auto":
+        return confidence
+    if _graph_attr(prob.graph, "edge_conf") is not None:
+        return "given"
+    return "info" if prob.info is not None else "constant"
+
+
+def _component_conf(prob: SyncProblem, mode: str) -> Tensor:
+    """``(E_c, 3)`` float64 confidences of the component's measurements from source ``mode``."""
     graph = prob.graph
-    ec = _graph_attr(graph, "edge_conf")
-    if ec is None:
-        raise GraphError("method 'mdgd' needs graph.edge_conf (E, 3) = [overlap, ICR, IPR] per edge; build the graph "
-                         "with register_scans or PoseGraph.from_measurements(..., edge_conf=...)")
-    eids = torch.from_numpy(np.asarray(prob.edge_ids, dtype=np.int64))
-    conf = ec.reshape(int(graph.edge_index.shape[1]), -1)[eids].double().clone()
+    if mode == "given":
+        ec = _graph_attr(graph, "edge_conf")
+        if ec is None:
+            raise GraphError("method 'mdgd' needs graph.edge_conf (E, 3) = [overlap, ICR, IPR] per edge; build the "
+                             "graph with register_scans or PoseGraph.from_measurements(..., edge_conf=...), or pass "
+                             "confidence='info' (from graph.edge_info, e.g. a g2o file's information) or 'constant'")
+        eids = torch.from_numpy(np.asarray(prob.edge_ids, dtype=np.int64))
+        return ec.reshape(int(graph.edge_index.shape[1]), -1)[eids].double().clone()
+    if mode == "info":
+        if prob.info is None:
+            raise GraphError("confidence='info' needs graph.edge_info (E, 6, 6), the information matrix of each edge "
+                             "(g2o order x y z rx ry rz); without it use confidence='constant'")
+        return torch.from_numpy(edge_conf_from_info(prob.info))
+    return torch.from_numpy(constant_edge_conf(prob.num_edges))
+
+
+def component_graph(prob: SyncProblem, drop_conf: Sequence[str] = (), confidence: str = "given") -> PoseGraph:
+    """The network input of one component: a float64 :class:`PoseGraph` with local node ids, ``edge_conf`` (from
+    the source ``confidence``, :func:`resolve_confidence`), ``init_pose``, ``node_conf``, ``root`` and ``scale``
+    (module docstring)."""
+    graph = prob.graph
+    conf = _component_conf(prob, resolve_confidence(prob, confidence))
     for name in drop_conf:
         if name not in EDGE_CONF_NAMES:
             raise ValueError(f"drop_conf: unknown edge_conf column {name!r}; choose from {EDGE_CONF_NAMES}")
@@ -193,26 +224,31 @@ def _polish(prob: SyncProblem, P: np.ndarray, w_net: np.ndarray, iters: int, sig
 @register_method("mdgd")
 def _mdgd(prob: SyncProblem, model: torch.nn.Module | None = None, refine: bool | None = None,
           drop_conf: Sequence[str] = (), threads: int = 1, polish: int = 0,
-          rot_refine_iters: int | None = None, weight_floor: float | None = None) -> SyncOutput:
+          rot_refine_iters: int | None = None, weight_floor: float | None = None,
+          confidence: str = "given") -> SyncOutput:
     """MotionSyncNet on one component. ``model``: a MotionSyncNet (default: the shipped one). ``refine``: override
     the model's least-squares translation refinement (``False``: the coarse translation head).
     ``rot_refine_iters``: override the model's rotation-refinement steps (``0``: the rotation head).
     ``weight_floor``: override the model's edge-weight floor. ``drop_conf``:
     ``edge_conf`` columns to zero (``"icr"``, ``"ipr"``, ``"overlap"``). ``threads``: torch threads while it runs.
     ``polish``: IRLS rounds of a classical polish from the network's poses and edge weights (0 = off, the paper's
-    method; see :func:`_polish`). The returned ``weight`` is the network's edge weight ``(E,)``."""
+    method; see :func:`_polish`). ``confidence``: where ``edge_conf`` comes from, ``"given"`` (default), ``"info"``,
+    ``"constant"`` or ``"auto"`` (module docstring). The returned ``weight`` is the network's edge weight ``(E,)``;
+    ``info["confidence"]`` the confidence source used."""
     net = default_sync_model() if model is None else model
-    g = component_graph(prob, drop_conf)
+    mode = resolve_confidence(prob, confidence)
+    g = component_graph(prob, drop_conf, mode)
     P, w = _run(net, g, {"refine": refine, "rot_refine_iters": rot_refine_iters, "weight_floor": weight_floor},
                 threads)
     if polish > 0:
         P = _polish(prob, P, w, int(polish))
-    return SyncOutput(P, weight=w, info={"scale": float(g.scale), "root": int(g.root)})
+    return SyncOutput(P, weight=w, info={"scale": float(g.scale), "root": int(g.root), "confidence": mode})
 
 
 def learned_synchronize(graph, model: torch.nn.Module | None = None, *, refine: bool | None = None,
                         drop_conf: Sequence[str] = (), threads: int = 1, polish: int = 0,
-                        rot_refine_iters: int | None = None, weight_floor: float | None = None) -> Tensor:
+                        rot_refine_iters: int | None = None, weight_floor: float | None = None,
+                        confidence: str = "given") -> Tensor:
     """Scan->world poses ``(N, 4, 4)`` float64 of ``graph`` by the learned synchroniser (method ``"mdgd"``).
 
     Each connected component is solved separately and gauged like the classical methods (``graph.root`` or the
@@ -220,9 +256,10 @@ def learned_synchronize(graph, model: torch.nn.Module | None = None, *, refine: 
     from ``graph`` and for the options.
 
     Raises:
-        GraphError: no ``edge_conf``, or what :func:`mdgd_pyg.sync.synchronize` raises.
+        GraphError: no ``edge_conf`` with ``confidence="given"`` (no ``edge_info`` with ``"info"``), or what
+            :func:`mdgd_pyg.sync.synchronize` raises.
         FormatError: ``model`` is ``None`` and no shipped weights exist.
     """
     return synchronize_components(graph, "mdgd", model=model, refine=refine, drop_conf=tuple(drop_conf),
                                   threads=threads, polish=polish, rot_refine_iters=rot_refine_iters,
-                                  weight_floor=weight_floor).poses
+                                  weight_floor=weight_floor, confidence=confidence).poses
