@@ -1,8 +1,15 @@
-"""``mdgd sync GRAPH --method M --out DIR``: synchronise a pose graph file with a classical method.
+"""``mdgd sync GRAPH --method M --out DIR``: synchronise a pose graph file with a classical or the learned method.
 
-GRAPH is a g2o / TORO file (read by :mod:`mdgd_pyg.io.g2o`; edges weighted by their information as in SE-Sync,
-``--unweighted`` to ignore it) or a saved :class:`~mdgd_pyg.data.PoseGraph` (``torch.save`` file ``.pt``). Writes
-``DIR/graph.g2o`` (the synchronised vertices and the input edges) and ``DIR/poses.json`` (scan -> world poses).
+GRAPH is a 3D g2o / TORO file (read by :mod:`mdgd_pyg.io.g2o`; edges weighted by their information as in SE-Sync,
+``--unweighted`` to ignore it; 2D files are refused) or a saved :class:`~mdgd_pyg.data.PoseGraph` (``torch.save``
+file ``.pt``). Writes ``DIR/graph.g2o`` (the synchronised vertices and the input edges) and ``DIR/poses.json``
+(scan -> world poses).
+
+The learned method (``--method mdgd``) reads per-edge confidences ``[overlap, ICR, IPR]``, which a g2o / TORO file
+does not have. ``--confidence`` picks their source (docs/method.md §12.5): ``auto`` (default) takes the graph's own
+(a saved PoseGraph with ``edge_conf``), else derives them from the information matrices (``info``: the edges ranked
+by information, mapped onto the network's training distribution of the three inputs; all edges alike when the
+information is the same everywhere), else ``constant`` (e.g. with ``--unweighted``).
 """
 
 from __future__ import annotations
@@ -26,6 +33,15 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--opt", action="append", default=[], metavar="KEY=VALUE",
                    help="method option, e.g. --opt iters=100 --opt loss=\"'none'\" (Python literal values)")
     p.add_argument("--unweighted", action="store_true", help="ignore the g2o information matrices")
+    p.add_argument("--confidence", choices=("auto", "given", "info", "constant"), default=None,
+                   help="--method mdgd only: where its per-edge [overlap, ICR, IPR] inputs come from. auto (default): "
+                        "the graph's own edge_conf if it has them (a saved PoseGraph), else 'info' if the file has "
+                        "information matrices, else 'constant'. given: the graph's edge_conf (error if absent). "
+                        "info: each edge's information (log geometric mean of SE-Sync's rotation and translation "
+                        "precisions), soft-ranked within the graph (ratios under 2x count partly as ties) and mapped "
+                        "onto the quantiles of the network's training inputs (more information: higher overlap and "
+                        "ICR, lower IPR); equal information gives the constant. constant: the training medians for "
+                        "every edge (the network then weighs edges by their geometry alone)")
     p.set_defaults(run=run)
     return p
 
@@ -97,9 +113,14 @@ def run(args) -> int:
     from mdgd_pyg.io.poses import write_poses_json
     from mdgd_pyg.sync import synchronize_components
 
+    opts = _options(args.opt)
+    if args.confidence is not None and args.method != "mdgd":
+        raise MdgdError(f"--confidence is an option of --method mdgd, not of {args.method!r}")
+    if args.method == "mdgd":
+        opts.setdefault("confidence", args.confidence or "auto")
     G, gf, ids = _load(args.graph, not args.unweighted)
     try:
-        res = synchronize_components(G, args.method, **_options(args.opt))
+        res = synchronize_components(G, args.method, **opts)
     except TypeError as err:
         if "unexpected keyword argument" not in str(err):
             raise
@@ -114,6 +135,9 @@ def run(args) -> int:
            f"{res.seconds:.2f} s")
     if gf is not None and not args.unweighted:
         msg += f", SE-Sync cost {se_sync_cost(gf, out_file.poses):.6g}"
+    used = sorted({d["confidence"] for d in res.info if "confidence" in d})
+    if used:
+        msg += f", confidences: {'/'.join(used)}"
     print(msg)
     if res.num_components > 1:
         print(f"note: the graph has {res.num_components} connected components; each has its own gauge "
