@@ -15,8 +15,25 @@ median relative rotation (deg) and translation (m) error over the 3DMatch pairs 
 then averaged over scenes), and synchronisation time per scene. Add a method with :func:`add_method` (a
 callable ``PoseGraph -> (N, 4, 4)`` scan->world poses); classical ones come from ``mdgd_pyg.sync.METHODS``.
 
+**Graphs without confidences** (a g2o / TORO file, docs/method.md §12.5): the ``*-info*`` / ``*-constant`` /
+``mdgd-cycle`` / ``mdgd-tree-residual`` / ``mdgd-given-g2o`` methods see each graph as ``mdgd sync`` sees a file: the
+relative poses and one information matrix per edge, SE-Sync's ``kappa`` / ``tau`` as edge weights, no
+``edge_conf``, no spanning tree, no scale (:func:`as_file_graph`). The information is made from the simulated
+registration (:func:`information_matrices`): ``inliers``, ``n_inliers * I_6`` (what ``mdgd register`` writes into
+its ``graph.g2o``), or ``sigma``, ``I_6 / sigma^2`` with the Pruned rule's residual ``sigma`` (an ICP-style
+covariance). ``mdgd-info`` / ``mdgd-info-sigma``: the learned method with ``confidence="info"``;
+``mdgd-constant``: ``confidence="constant"``; ``hr-irls-info`` / ``hr-irls-info-sigma``: HR-IRLS weighted by
+``kappa`` as ``mdgd sync --method hr-irls`` does on a file; ``mdgd-given-g2o``: the file graph with the simulated
+``edge_conf`` put back (separates the confidences from the initialisation). Two confidences that were considered
+and not shipped, for the record: ``mdgd-cycle`` ranks edges by information plus 3-cycle rotation consistency (the
+share of the edge's triangles that close within 10 deg), ``mdgd-tree-residual`` by information plus the rotation
+residual to the information-ranked spanning-tree initialisation.
+
 Run:  .venv/bin/python benchmarks/bench_sync.py [--methods eig-se3 rotavg hr-irls] [--graphs full sparse]
-          [--seed 0] [--scenes 2] [--threads 1] [--out benchmarks/results/sync.md]
+          [--seed 0] [--scenes 2] [--threads 1] [--out benchmarks/results/sync.md [--prepend TITLE]]
+
+``--prepend TITLE`` keeps an existing ``--out`` file: the report becomes a dated section ``## DATE: TITLE`` under
+its first (title) line, above the older sections.
 
 Threads: one torch thread and one BLAS thread by default. ``--threads N`` sets the torch threads (the learned
 ``mdgd`` gets ``threads=N``); BLAS threads follow ``OMP_NUM_THREADS`` / ``OPENBLAS_NUM_THREADS`` /
@@ -107,7 +124,115 @@ def _mst_graph(graph: PoseGraph) -> torch.Tensor:
     return spanning_tree_init(graph).poses
 
 
-_LOCAL = {"mst": _mst, "mst-graph": _mst_graph}
+INFO_MODELS = ("inliers", "sigma")
+
+
+def information_matrices(graph: PoseGraph, model: str = "inliers") -> np.ndarray:
+    """``(E, 6, 6)`` information per edge from the simulated registration: ``inliers``: ``n_inliers * I_6``;
+    ``sigma``: ``I_6 / sigma^2`` (the Pruned rule's residual, m)."""
+    if model == "inliers":
+        scale = graph.n_inliers.double().numpy()
+    elif model == "sigma":
+        scale = 1.0 / np.maximum(graph.sigma.double().numpy(), 1e-6) ** 2
+    else:
+        raise ValueError(f"information model must be one of {INFO_MODELS}, not {model!r}")
+    return scale[:, None, None] * np.eye(6)
+
+
+def as_file_graph(graph: PoseGraph, model: str = "inliers") -> PoseGraph:
+    """``graph`` as ``mdgd sync`` reads a g2o file of it: relative poses, information, SE-Sync weights, nothing else."""
+    from mdgd_pyg.sync import se_sync_weights
+
+    info = information_matrices(graph, model)
+    kappa, tau = se_sync_weights(info)
+    g = PoseGraph.from_measurements(int(graph.num_nodes), graph.edge_index, graph.rel_pose, dtype=torch.float64)
+    g.edge_info = torch.from_numpy(info)
+    g.edge_weight = torch.from_numpy(kappa)
+    g.edge_trans_weight = torch.from_numpy(tau)
+    return g
+
+
+def _file_method(method: str, model: str, **opts) -> BenchFn:
+    def run(graph: PoseGraph) -> torch.Tensor:
+        _, synchronize = _sync_api()
+        kw = {"threads": TORCH_THREADS, **opts} if method == "mdgd" else opts
+        return synchronize(as_file_graph(graph, model), method, **kw)
+
+    return run
+
+
+def _mid_rank(x: np.ndarray) -> np.ndarray:
+    from scipy.stats import rankdata
+
+    return (rankdata(x) - 0.5) / max(len(x), 1)
+
+
+def _triangle_consistency(g: PoseGraph, thr_deg: float = 10.0) -> np.ndarray:
+    """Per edge: (consistent 3-cycles + 1/2) / (3-cycles + 1), a cycle consistent if R_ij R_jk R_ki is within
+    ``thr_deg`` of the identity (either stored direction of each pair)."""
+    from mdgd_pyg.geometry import geodesic_angle
+
+    n, ei, rel = int(g.num_nodes), g.edge_index.numpy(), g.rel_pose.double().numpy()
+    M, A = np.zeros((n, n, 3, 3)), np.zeros((n, n), bool)
+    for e in range(ei.shape[1]):  # edge s -> t carries T_ts: measurement (i, j) = (t, s)
+        i, j = int(ei[1, e]), int(ei[0, e])
+        if not A[i, j]:
+            M[i, j], M[j, i] = rel[e, :3, :3], rel[e, :3, :3].T
+            A[i, j] = A[j, i] = True
+    good, total = np.zeros(ei.shape[1]), np.zeros(ei.shape[1])
+    for e in range(ei.shape[1]):
+        i, j = int(ei[1, e]), int(ei[0, e])
+        ks = np.flatnonzero(A[i] & A[j])
+        ks = ks[(ks != i) & (ks != j)]
+        if len(ks):
+            C = M[i, j][None] @ M[j, ks] @ M[ks, i]
+            good[e] = (np.degrees(geodesic_angle(C, np.eye(3)[None])) < thr_deg).sum()
+            total[e] = len(ks)
+    return (good + 0.5) / (total + 1.0)
+
+
+def _considered(kind: str) -> BenchFn:
+    """A confidence that was considered and not shipped (module docstring), on the file graph (``inliers`` model)."""
+
+    def run(graph: PoseGraph) -> torch.Tensor:
+        from mdgd_pyg.geometry import geodesic_angle
+        from mdgd_pyg.sync.confidence import conf_from_rank, information_score, soft_rank
+
+        _, synchronize = _sync_api()
+        g = as_file_graph(graph, "inliers")
+        q_info = soft_rank(information_score(g.edge_info.numpy()))
+        if kind == "cycle":
+            other = _triangle_consistency(g)
+        else:  # tree-residual: rotation residual to the tree built from the information-ranked confidences
+            g.edge_conf = torch.from_numpy(conf_from_rank(q_info))
+            P0 = spanning_tree_init(g).poses.double().numpy()
+            ei, R = g.edge_index.numpy(), g.rel_pose.double().numpy()[:, :3, :3]
+            R_tree = P0[ei[1], :3, :3].transpose(0, 2, 1) @ P0[ei[0], :3, :3]  # R_ts of the tree
+            other = -np.degrees(geodesic_angle(R_tree, R))
+        g.edge_conf = torch.from_numpy(conf_from_rank(_mid_rank(_mid_rank(q_info) + _mid_rank(other))))
+        return synchronize(g, "mdgd", confidence="given", threads=TORCH_THREADS)
+
+    return run
+
+
+def _given_on_file_graph(graph: PoseGraph) -> torch.Tensor:
+    _, synchronize = _sync_api()
+    g = as_file_graph(graph, "inliers")
+    g.edge_conf = graph.edge_conf.clone()
+    return synchronize(g, "mdgd", confidence="given", threads=TORCH_THREADS)
+
+
+_LOCAL = {
+    "mst": _mst, "mst-graph": _mst_graph,
+    "mdgd-info": _file_method("mdgd", "inliers", confidence="info"),
+    "mdgd-info-sigma": _file_method("mdgd", "sigma", confidence="info"),
+    "mdgd-constant": _file_method("mdgd", "inliers", confidence="constant"),
+    "hr-irls-info": _file_method("hr-irls", "inliers"),
+    "hr-irls-info-sigma": _file_method("hr-irls", "sigma"),
+    "mdgd-given-g2o": _given_on_file_graph,
+    "mdgd-cycle": _considered("cycle"),
+    "mdgd-tree-residual": _considered("tree-residual"),
+}  # fmt: skip
 
 
 def _method(name: str) -> BenchFn:
@@ -299,6 +424,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="override a MeasurementParams field, e.g. --param consistent_outliers=0.6")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch intra-op threads, also given to mdgd (default 1; BLAS threads: see the docstring)")
+    ap.add_argument("--prepend", metavar="TITLE", default=None,
+                    help="keep the --out file: add this run as a dated section '## DATE: TITLE' above the older ones")
     ap.add_argument("--verbose", action="store_true")
     args = ap.parse_args(argv)
     global TORCH_THREADS
@@ -318,9 +445,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(table)
     print(f"\n{len(scenes)} scenes, seed {args.seed}, total {total:.0f} s")
     if args.out:
-        cmd = "python benchmarks/bench_sync.py " + " ".join(sys.argv[1:] if argv is None else argv)
-        text = (
-            "# Semi-real 3DMatch synchronisation benchmark\n\n"
+        import shlex
+
+        cmd = "python benchmarks/bench_sync.py " + shlex.join(sys.argv[1:] if argv is None else argv)
+        title = "# Semi-real 3DMatch synchronisation benchmark\n\n"
+        body = (
             f"Made by `{cmd}` (commit {_git_commit()}, {platform.processor() or platform.machine()}, "
             f"torch threads {torch.get_num_threads()}, BLAS threads {os.environ.get('OMP_NUM_THREADS')}, "
             f"total {total:.0f} s). Real GT poses / overlaps / pair lists of the 3DMatch test scenes, "
@@ -333,6 +462,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"{table}\n\n"
             f"Measurement parameters: `{params.as_dict()}`\n"
         )
+        text = title + body
+        if args.prepend is not None:
+            old = args.out.read_text() if args.out.exists() else title
+            head, _, rest = old.partition("\n")
+            section = f"## {time.strftime('%Y-%m-%d')}: {args.prepend}\n\n{body}"
+            text = f"{head}\n\n{section}\n{rest.lstrip(chr(10))}"
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(text)
         print(f"wrote {args.out}")
