@@ -52,6 +52,9 @@ METHOD_ROWS = (
     ("gtsam LM, iso noise, from file vertices", "gtsam", {"loss": "none", "init": "graph"}, "iso"),
     ("gtsam LM, full info, from spectral", "gtsam", {"loss": "none", "init": "spectral"}, "full"),
     ("gtsam LM, full info, from file vertices", "gtsam", {"loss": "none", "init": "graph"}, "full"),
+    # The learned synchroniser: the files have no [overlap, ICR, IPR] (docs/method.md §12.5).
+    ("mdgd, confidence=info", "mdgd", {"confidence": "info"}, "full"),
+    ("mdgd, confidence=constant", "mdgd", {"confidence": "constant"}, None),
 )
 
 
@@ -65,7 +68,11 @@ with several degrees of rotation noise, which is why they land above plain `spec
 Levenberg-Marquardt (at most 100 iterations) on Pose3 between-factors, either with the isotropic noise that makes
 its cost match F to first order (information diag(2 tau, 4 kappa): geodesic instead of chordal rotation term) or
 with the file's full information matrices (permuted to GTSAM's rotation-first order, not rescaled), which is a
-different objective than F (anisotropic: on cubicle its optimum has a much larger F). sphere2500 ground truth:
+different objective than F (anisotropic: on cubicle its optimum has a much larger F). `mdgd`: the shipped learned
+synchroniser (trained on small indoor registration graphs, not on SLAM trajectories) with its per-edge
+confidences derived from the information matrices (`info`) or the same for every edge (`constant`); most of these
+files give every edge the same information, so the two differ only by the spanning-tree initialisation's
+tie-break. sphere2500 ground truth:
 exact synchronisation of the noise-free TORO graph; ATE = RMS position error after a rigid alignment of the
 positions, rotation error = mean angle after that alignment.
 """
