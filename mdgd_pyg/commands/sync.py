@@ -28,20 +28,24 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                               description=__doc__.splitlines()[0])
     p.add_argument("graph", type=Path, help="pose graph: .g2o / TORO .graph/.txt, or a torch.save'd PoseGraph .pt")
     p.add_argument("--method", default="hr-irls",
-                   help="eig-se3, spectral, rotavg, l1-irls, hr-irls (default), hara, gtsam, or a registered one")
+                   help="eig-se3, spectral, rotavg, l1-irls, hr-irls (default), hara, gtsam, shonan, lits, mdgd (the "
+                        "learned synchroniser, see --confidence), or a registered one")
     p.add_argument("--out", type=Path, required=True, help="output folder (created)")
     p.add_argument("--opt", action="append", default=[], metavar="KEY=VALUE",
                    help="method option, e.g. --opt iters=100 --opt loss=\"'none'\" (Python literal values)")
     p.add_argument("--unweighted", action="store_true", help="ignore the g2o information matrices")
     p.add_argument("--confidence", choices=("auto", "given", "info", "constant"), default=None,
-                   help="--method mdgd only: where its per-edge [overlap, ICR, IPR] inputs come from. auto (default): "
-                        "the graph's own edge_conf if it has them (a saved PoseGraph), else 'info' if the file has "
-                        "information matrices, else 'constant'. given: the graph's edge_conf (error if absent). "
-                        "info: each edge's information (log geometric mean of SE-Sync's rotation and translation "
-                        "precisions), soft-ranked within the graph (ratios under 2x count partly as ties) and mapped "
-                        "onto the quantiles of the network's training inputs (more information: higher overlap and "
-                        "ICR, lower IPR); equal information gives the constant. constant: the training medians for "
-                        "every edge (the network then weighs edges by their geometry alone)")
+                   help="--method mdgd only: where its per-edge [overlap, ICR, IPR] inputs come from. auto "
+                        "(default): the graph's own edge_conf if it has them (a saved PoseGraph), else 'info' if "
+                        "the file has information matrices, else 'constant'. given: the graph's edge_conf (error if "
+                        "absent). info: each edge's information (log geometric mean of SE-Sync's rotation and "
+                        "translation precisions), soft-ranked within each connected component (ratios under 2x "
+                        "count partly as ties) and mapped onto the quantiles of the network's training inputs (more "
+                        "information: higher overlap and ICR, lower IPR); equal information gives the constant; "
+                        "meant for registration graphs, where little information marks a doubtful pair (on "
+                        "outlier-free SLAM graphs prefer constant or a classical method). constant: the training "
+                        "medians for every edge (the network then weighs edges by their geometry alone). See "
+                        "docs/method.md section 12.5")
     p.set_defaults(run=run)
     return p
 
