@@ -157,3 +157,33 @@ def test_a_weak_bridge_no_other_pair_confirms_is_left_out_and_a_confirmed_one_st
     T = {p: se3_inverse(P[p[0]]) @ P[p[1]] for p in T}
     inliers[(3, 4)] = 12
     assert not verify_solution(P, T, inliers, 0.05, keypoints=kps, matches=matches, min_inliers=10).bridges
+
+
+def test_a_weak_bridge_is_confirmed_by_geometry_where_the_free_space_test_is_on(room):
+    """No other pair across a weak bridge has matches that fit it, but at the right solution other pairs across lie
+    on each other with neither in the other's free space: the bridge stays. Turned wrong, or with the test off, or
+    with the bridge's own pose failing the test, it is left out."""
+    from mdgd_pyg.frontend.matching import Matches
+
+    pts, gt, v = room
+    rng = np.random.default_rng(1)
+    kps = [rng.uniform(-2, 2, (100, 3)) for _ in range(6)]  # matches that fit no pose
+    matches = {(i, j): Matches(np.arange(50), np.arange(50, 100), np.zeros(50, np.float32))
+               for i in range(6) for j in range(i + 1, 6)}
+    strong = [(0, 1), (1, 2), (0, 2), (3, 4), (4, 5), (3, 5)]
+    inliers = {**dict.fromkeys(strong, 200), (2, 3): 12}
+    vps = [np.zeros(3)] * 6
+    measured = {(2, 3): 0.01}
+
+    def check(P, free_space=0.05, seen=measured):
+        T = {p: _rel(P, *p) for p in inliers}
+        return verify_solution(P, T, inliers, v, pts, vps, free_space=free_space, strong_inliers=30,
+                               measured=seen, keypoints=kps, matches=matches, min_inliers=10)
+
+    ok = check(gt)
+    assert not ok.bridges and not ok.drop
+    assert check(gt, free_space=0.0).drop == {(2, 3)}  # no free-space test: matches alone decide
+    assert check(gt, seen={(2, 3): 0.2}).drop == {(2, 3)}  # the bridge's own pose failed the test
+    wrong = gt.copy()
+    wrong[3:] = gt[2] @ _turn(180.0) @ se3_inverse(gt[2]) @ gt[3:]
+    assert (2, 3) in check(wrong).drop

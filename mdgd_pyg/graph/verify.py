@@ -17,7 +17,9 @@ A pose graph's solution can be wrong in two ways that the synchroniser cannot se
   its *implied inliers*. A right join has others: on the outdoor LiDAR half, the weak pair that joins scans 72-87 to
   the rest (29 inliers) has 27 other pairs across with 5-64 implied inliers. A chance alignment has none: a pair with
   12 inliers that turned two LiDAR scans by 180° had at most 4 across it. A bridge whose other pairs across reach
-  fewer than ``min_inliers`` implied inliers is left out.
+  fewer than ``min_inliers`` implied inliers is left out, unless the free-space test is on, the bridge's own pose
+  passed it, and the solution lays another pair across on each other without a free-space conflict (matches miss
+  right joins where the other pairs overlap little).
 * **a wrong join that agrees with itself**: a block of scans joined to the rest by pairs that are each plausible
   and consistent with each other (a repeated façade, look-alike rooms), so every residual is small. It shows where
   the solution puts two scans together that were never registered as a pair: one puts surfaces in space the other
@@ -41,8 +43,8 @@ import numpy as np
 from mdgd_pyg.geometry import geodesic_angle, se3_inverse
 from mdgd_pyg.graph.construction import components
 
-__all__ = ["EDGE_DEG", "EDGE_VOXELS", "JOIN_MARGIN", "EdgeResidual", "Conflict", "Verification", "edge_residuals",
-           "verify_solution"]
+__all__ = ["CONFIRM_OVERLAP", "EDGE_DEG", "EDGE_VOXELS", "JOIN_MARGIN", "EdgeResidual", "Conflict", "Verification",
+           "edge_residuals", "geometric_overlap", "verify_solution"]
 
 Pair = tuple[int, int]
 
@@ -52,6 +54,8 @@ JOIN_MARGIN = 2.0
 EDGE_DEG = 5.0
 #: ... and this many voxels of translation
 EDGE_VOXELS = 10.0
+#: a weak bridge is confirmed by another pair across that the solution puts this much together (free space on)
+CONFIRM_OVERLAP = 0.1
 
 
 @dataclass(frozen=True)
@@ -233,8 +237,9 @@ def verify_solution(poses: np.ndarray, transforms: dict[Pair, np.ndarray], inlie
     drop = {p for sp in splits for p in (*sp.agree, *sp.against)}
     bridges = []
     if keypoints is not None and matches is not None:
+        seen = (points, viewpoints, free_space, measured or {}) if free_space > 0 and points is not None else None
         bridges = _lone_bridges(n, poses, [p for p in transforms if p not in drop], inliers, voxel_size, keypoints,
-                                matches, strong_inliers, min_inliers)
+                                matches, strong_inliers, min_inliers, seen)
         drop.update(b.bridge for b in bridges)
     conflicts: list[Conflict] = []
     if free_space > 0 and points is not None and viewpoints is not None:
@@ -260,13 +265,20 @@ def implied_inliers(poses: np.ndarray, keypoints: Sequence[np.ndarray], pair: Pa
 
 def _lone_bridges(n: int, poses: np.ndarray, kept: Sequence[Pair], inliers: dict[Pair, int], voxel_size: float,
                   keypoints: Sequence[np.ndarray], matches: dict[Pair, Any], strong_inliers: int,
-                  min_inliers: int) -> list[LoneBridge]:
+                  min_inliers: int, seen: tuple | None = None) -> list[LoneBridge]:
     """The weak bridges of the graph of ``kept`` pairs that no other matched pair across confirms (module
     docstring), left out one at a time, the weakest first: a right pair that hangs on a wrong one (two scans
     turned together) stays, as its own group, once the wrong one is out. A bridge with no other matched pair
     across has nothing to contradict it and stays, and so does a bridge to a single scan: at 1500 keypoints a
     generated room's right leaf pair (21 inliers) had at most 6 implied inliers in its scan's other pairs, where
-    a wrong 180° join of two LiDAR scans had 4, too close to tell."""
+    a wrong 180° join of two LiDAR scans had 4, too close to tell.
+
+    Where the free-space test is on (``seen``: points, viewpoints, threshold, each used pair's violation at its own
+    pose), a bridge whose own pose passed it is also confirmed by geometry: another pair across that the solution
+    puts together (:func:`geometric_overlap` at least ``CONFIRM_OVERLAP``) with neither scan's points in the
+    other's free space. On every 4th kitchen fragment, fragments 4-16 (14 inliers, right to 1.5°) are the only
+    registered pair across; the best other pair had 6 implied inliers, but 22 % of fragment 8 lies on fragment 4
+    at the solution, within the free space of both."""
     import networkx as nx
 
     G = nx.Graph()
@@ -295,7 +307,7 @@ def _lone_bridges(n: int, poses: np.ndarray, kept: Sequence[Pair], inliers: dict
                 if q not in implied:
                     implied[q] = implied_inliers(poses, keypoints, q, matches[q], tau)
             best = max(implied[q] for q in others)
-            if best < min_inliers:
+            if best < min_inliers and not (seen is not None and _seen_together(poses, p, others, voxel_size, *seen)):
                 found.append(LoneBridge(p, tuple(sorted(side)), tuple(sorted(comp - side)), best))
         if not found:
             break
@@ -303,6 +315,40 @@ def _lone_bridges(n: int, poses: np.ndarray, kept: Sequence[Pair], inliers: dict
         G.remove_edge(*weakest.bridge)
         out.append(weakest)
     return out
+
+
+def geometric_overlap(points_a: np.ndarray, points_b: np.ndarray, T_ab: np.ndarray, tau: float) -> float:
+    """The larger fraction, over both directions, of one scan's points ``(K, 3)`` within ``tau`` of the other's
+    under ``T_ab`` (maps scan b into scan a)."""
+    from scipy.spatial import cKDTree
+
+    a = np.asarray(points_a, dtype=np.float64)
+    b = np.asarray(points_b, dtype=np.float64) @ T_ab[:3, :3].T + T_ab[:3, 3]
+    if len(a) == 0 or len(b) == 0:
+        return 0.0
+    da, _ = cKDTree(b).query(a, distance_upper_bound=tau)
+    db, _ = cKDTree(a).query(b, distance_upper_bound=tau)
+    return float(max(np.isfinite(da).mean(), np.isfinite(db).mean()))
+
+
+def _seen_together(poses: np.ndarray, bridge: Pair, others: Sequence[Pair], voxel_size: float, points, viewpoints,
+                   free_space: float, measured: dict[Pair, float | None]) -> bool:
+    """Whether a weak bridge whose pose passed the free-space test has another pair across that the solution puts
+    together without a free-space conflict (:func:`_lone_bridges`)."""
+    from mdgd_pyg.frontend.visibility import free_space_violation
+
+    own = measured.get(bridge)
+    if own is None or own > free_space:
+        return False
+    for a, b in others:
+        if viewpoints[a] is None or viewpoints[b] is None:
+            continue
+        T = se3_inverse(poses[a]) @ poses[b]
+        if geometric_overlap(points[a], points[b], T, 2.0 * voxel_size) < CONFIRM_OVERLAP:
+            continue
+        if free_space_violation(points[a], viewpoints[a], points[b], viewpoints[b], T, voxel_size) <= free_space:
+            return True
+    return False
 
 
 def _contradicted_joins(n: int, transforms: dict[Pair, np.ndarray], holds: dict[Pair, bool],

@@ -132,7 +132,7 @@ class FreeSpaceCalibration:
 
 
 #: :func:`calibrate_free_space` needs at least this many strong pairs with a measured violation
-FREE_SPACE_MIN_STRONG = 5
+FREE_SPACE_MIN_STRONG = 3
 
 
 def calibrate_free_space(regs: dict[Pair, PairRegistration], config: PipelineConfig) -> FreeSpaceCalibration:
