@@ -187,3 +187,41 @@ def test_a_weak_bridge_is_confirmed_by_geometry_where_the_free_space_test_is_on(
     wrong = gt.copy()
     wrong[3:] = gt[2] @ _turn(180.0) @ se3_inverse(gt[2]) @ gt[3:]
     assert (2, 3) in check(wrong).drop
+
+
+def _floor_scans(shared_structure: bool, seed: int = 0):
+    """Six scans of one floor (z = 0, 6 m across, seen from 1.5 m above the centre), each with a block of points
+    under the floor's centre (hidden from the viewpoint, so no free-space conflict): the same block in every scan
+    (``shared_structure``) or a block of its own, 1 m from the others'."""
+    rng = np.random.default_rng(seed)
+    scans = []
+    for k in range(6):
+        floor = np.c_[rng.uniform(-3, 3, (3000, 2)), np.zeros(3000)]
+        x0 = 0.0 if shared_structure else 1.0 * k - 2.5
+        block = np.c_[rng.uniform(x0 - 0.3, x0 + 0.3, 600), rng.uniform(-0.3, 0.3, 600), rng.uniform(-1.0, -0.4, 600)]
+        scans.append(np.vstack([floor, block]))
+    return scans
+
+
+@pytest.mark.parametrize("shared_structure", [True, False])
+def test_a_weak_bridge_is_not_confirmed_by_overlap_on_a_plane_alone(shared_structure):
+    """Pairs across a weak bridge that lie on each other only on a shared floor do not confirm it (a floor or the
+    ground lies on itself under many wrong poses); the same pairs with shared structure off the floor do."""
+    from mdgd_pyg.frontend.matching import Matches
+    from mdgd_pyg.graph.verify import off_plane
+
+    pts = _floor_scans(shared_structure)
+    v = 0.05
+    assert off_plane(pts[0], 2 * v).sum() == 600  # the block, and none of the floor
+    P = np.stack([np.eye(4)] * 6)
+    rng = np.random.default_rng(1)
+    kps = [rng.uniform(-2, 2, (100, 3)) for _ in range(6)]  # matches that fit no pose
+    matches = {(i, j): Matches(np.arange(50), np.arange(50, 100), np.zeros(50, np.float32))
+               for i in range(6) for j in range(i + 1, 6)}
+    strong = [(0, 1), (1, 2), (0, 2), (3, 4), (4, 5), (3, 5)]
+    inliers = {**dict.fromkeys(strong, 200), (2, 3): 12}
+    T = {p: _rel(P, *p) for p in inliers}
+    vps = [np.array([0.0, 0.0, 1.5])] * 6
+    out = verify_solution(P, T, inliers, v, pts, vps, free_space=0.05, strong_inliers=30, measured={(2, 3): 0.01},
+                          keypoints=kps, matches=matches, min_inliers=10)
+    assert ((2, 3) in out.drop) is (not shared_structure)

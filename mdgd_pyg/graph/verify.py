@@ -18,8 +18,8 @@ A pose graph's solution can be wrong in two ways that the synchroniser cannot se
   the rest (29 inliers) has 27 other pairs across with 5-64 implied inliers. A chance alignment has none: a pair with
   12 inliers that turned two LiDAR scans by 180° had at most 4 across it. A bridge whose other pairs across reach
   fewer than ``min_inliers`` implied inliers is left out, unless the free-space test is on, the bridge's own pose
-  passed it, and the solution lays another pair across on each other without a free-space conflict (matches miss
-  right joins where the other pairs overlap little).
+  passed it, and the solution lays another pair across on each other, away from each scan's dominant plane,
+  without a free-space conflict (matches miss right joins where the other pairs overlap little).
 * **a wrong join that agrees with itself**: a block of scans joined to the rest by pairs that are each plausible
   and consistent with each other (a repeated façade, look-alike rooms), so every residual is small. It shows where
   the solution puts two scans together that were never registered as a pair: one puts surfaces in space the other
@@ -44,7 +44,7 @@ from mdgd_pyg.geometry import geodesic_angle, se3_inverse
 from mdgd_pyg.graph.construction import components
 
 __all__ = ["CONFIRM_OVERLAP", "EDGE_DEG", "EDGE_VOXELS", "JOIN_MARGIN", "EdgeResidual", "Conflict", "Verification",
-           "edge_residuals", "geometric_overlap", "verify_solution"]
+           "edge_residuals", "geometric_overlap", "off_plane", "verify_solution"]
 
 Pair = tuple[int, int]
 
@@ -275,10 +275,11 @@ def _lone_bridges(n: int, poses: np.ndarray, kept: Sequence[Pair], inliers: dict
 
     Where the free-space test is on (``seen``: points, viewpoints, threshold, each used pair's violation at its own
     pose), a bridge whose own pose passed it is also confirmed by geometry: another pair across that the solution
-    puts together (:func:`geometric_overlap` at least ``CONFIRM_OVERLAP``) with neither scan's points in the
-    other's free space. On every 4th kitchen fragment, fragments 4-16 (14 inliers, right to 1.5°) are the only
-    registered pair across; the best other pair had 6 implied inliers, but 22 % of fragment 8 lies on fragment 4
-    at the solution, within the free space of both."""
+    puts together (:func:`geometric_overlap` of the points off each scan's dominant plane at least
+    ``CONFIRM_OVERLAP``) with neither scan's points in the other's free space. On every 4th kitchen fragment,
+    fragments 4-16 (14 inliers, right to 1.5°) are the only registered pair across; the best other pair had 6
+    implied inliers, but 21 % of fragment 8's points off its dominant plane lie on fragment 4's at the solution,
+    within the free space of both."""
     import networkx as nx
 
     G = nx.Graph()
@@ -331,20 +332,44 @@ def geometric_overlap(points_a: np.ndarray, points_b: np.ndarray, T_ab: np.ndarr
     return float(max(np.isfinite(da).mean(), np.isfinite(db).mean()))
 
 
+def off_plane(points: np.ndarray, tau: float) -> np.ndarray:
+    """``(K,)`` bool: the points of ``points (K, 3)`` farther than ``tau`` from the scan's dominant plane (Open3D's
+    RANSAC plane fit, 3 points, 1000 iterations, Open3D's random seed set to 0 so that the result repeats). All true
+    for fewer than 3 points."""
+    import open3d as o3d
+
+    p = np.asarray(points, dtype=np.float64)
+    keep = np.ones(len(p), dtype=bool)
+    if len(p) < 3:
+        return keep
+    o3d.utility.random.seed(0)
+    _, on_plane = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p)).segment_plane(float(tau), 3, 1000)
+    keep[np.asarray(on_plane, dtype=np.int64)] = False
+    return keep
+
+
 def _seen_together(poses: np.ndarray, bridge: Pair, others: Sequence[Pair], voxel_size: float, points, viewpoints,
                    free_space: float, measured: dict[Pair, float | None]) -> bool:
     """Whether a weak bridge whose pose passed the free-space test has another pair across that the solution puts
-    together without a free-space conflict (:func:`_lone_bridges`)."""
+    together without a free-space conflict (:func:`_lone_bridges`). The overlap counts only the points off each
+    scan's dominant plane (:func:`off_plane`): a floor or the ground lies on itself under many wrong poses (two
+    street scans turned 180 degrees about the vertical had 19-23 % of their points on each other, all of them on
+    the ground, and none off it)."""
     from mdgd_pyg.frontend.visibility import free_space_violation
 
     own = measured.get(bridge)
     if own is None or own > free_space:
         return False
+    tau = 2.0 * voxel_size
+    off: dict[int, np.ndarray] = {}
     for a, b in others:
         if viewpoints[a] is None or viewpoints[b] is None:
             continue
+        for k in (a, b):
+            if k not in off:
+                off[k] = off_plane(points[k], tau)
         T = se3_inverse(poses[a]) @ poses[b]
-        if geometric_overlap(points[a], points[b], T, 2.0 * voxel_size) < CONFIRM_OVERLAP:
+        if geometric_overlap(points[a][off[a]], points[b][off[b]], T, tau) < CONFIRM_OVERLAP:
             continue
         if free_space_violation(points[a], viewpoints[a], points[b], viewpoints[b], T, voxel_size) <= free_space:
             return True
