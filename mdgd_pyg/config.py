@@ -23,6 +23,13 @@ FREE_SPACE_TRUST, FREE_SPACE_FLOOR, FREE_SPACE_SPREAD = 0.03, 0.05, 5.0
 AUTO_ALL_PAIRS = 60  # candidates="auto": every pair is matched up to this many scans, grown candidates above
 
 
+# The synchronisers mdgd_pyg.sync registers itself (tests/test_background_import.py checks they equal its METHODS):
+# the pipeline checks a name against them before any work without importing torch and PyG; another name is looked
+# up in mdgd_pyg.sync.METHODS (methods added with register_method).
+SYNC_METHODS = ("mdgd", "lits", "lits-rot", "spectral", "eig-se3", "hr-irls", "rotavg", "l1-irls", "hara", "gtsam",
+                "shonan")
+
+
 @dataclass(frozen=True)
 class PipelineConfig:
     """Settings of :func:`~mdgd_pyg.pipeline.register_scans` (all have defaults; override with

@@ -12,7 +12,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "mdgd_pyg"
 
 # Floor of each top-level module or subpackage; "__init__" is the package's own facade.
 FLOORS = {
-    "errors": 0, "config": 0, "geometry": 0, "synth": 0, "executors": 0,
+    "errors": 0, "config": 0, "arrays": 0, "preload": 0, "geometry": 0, "synth": 0, "executors": 0,
     "data": 1, "io": 1, "metrics": 1, "datasets": 1, "sim": 1,
     "frontend": 2,
     "graph": 3, "fine": 3,

@@ -163,7 +163,6 @@ def run_pipeline(inputs, args, command: str, **kwargs):
     Normals face each scan's origin unless ``args.orient_normals`` is false."""
     from mdgd_pyg.executors import make_executor
     from mdgd_pyg.pipeline import register_scans
-    from mdgd_pyg.report import write_report
 
     seen: set[str] = set()
     try:
@@ -181,6 +180,8 @@ def run_pipeline(inputs, args, command: str, **kwargs):
                 viewpoints="origin" if args.orient_normals else None, executor=executor,
                 cache=getattr(args, "cache_dir", None), **kwargs,
             )  # fmt: skip
+            from mdgd_pyg.report import write_report  # torch (geometry): after the pipeline, which imported it
+
             files = write_report(result, args.out, figure=not args.no_figure, html=not args.no_html)
         finally:
             if executor is not None:
@@ -255,7 +256,13 @@ def run(args) -> int:
     if not inputs:
         print("mdgd register: error: no scan files found in " + ", ".join(map(str, args.scans)), file=sys.stderr)
         return EXIT_FATAL
-    result, files = run_pipeline(inputs, args, "register")
+    from mdgd_pyg import preload
+
+    preload.start()  # torch and PyG import while the scans are read and described (docs/architecture.md)
+    try:
+        result, files = run_pipeline(inputs, args, "register")
+    finally:
+        preload.wait()  # an early error: no exit while the daemon thread is inside an import
     print_summary(result, files, args.out)
     lost = any(reason != "duplicate" for _, reason in result.skipped)  # a repeated file loses nothing
     return EXIT_PARTIAL if lost or not result.placed.all() else EXIT_OK

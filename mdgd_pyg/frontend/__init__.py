@@ -9,20 +9,30 @@ Typical use (one voxel size for the whole scan set)::
     res = register_pair(feats[a].keypoints, feats[b].keypoints, m, v, clique=cons.clique)   # res.T maps b into a
 
 Open3D is imported inside the functions that need it.
+
+The names below are imported on first use: the features (``descriptors``) need NumPy and Open3D only, matching and
+RANSAC need torch (``mdgd register`` computes features while torch imports, docs/architecture.md).
 """
 
-from mdgd_pyg.frontend.descriptors import ScanFeatures, compute_features, default_voxel_size, load_features_npz
-from mdgd_pyg.frontend.matching import (
-    DEFAULT_QUANTILES,
-    MATCH_STAT_NAMES,
-    Consistency,
-    Matches,
-    ecdf_thresholds,
-    geometric_consistency,
-    match_statistics,
-    mutual_nn,
-)
-from mdgd_pyg.frontend.pairwise import PairResult, kabsch_batched, register_pair
+import importlib
+
+_LAZY = {  # name -> the module that defines it, imported on first use (see the docstring)
+    "ScanFeatures": "mdgd_pyg.frontend.descriptors",
+    "compute_features": "mdgd_pyg.frontend.descriptors",
+    "default_voxel_size": "mdgd_pyg.frontend.descriptors",
+    "load_features_npz": "mdgd_pyg.frontend.descriptors",
+    "DEFAULT_QUANTILES": "mdgd_pyg.frontend.matching",
+    "MATCH_STAT_NAMES": "mdgd_pyg.frontend.matching",
+    "Consistency": "mdgd_pyg.frontend.matching",
+    "Matches": "mdgd_pyg.frontend.matching",
+    "ecdf_thresholds": "mdgd_pyg.frontend.matching",
+    "geometric_consistency": "mdgd_pyg.frontend.matching",
+    "match_statistics": "mdgd_pyg.frontend.matching",
+    "mutual_nn": "mdgd_pyg.frontend.matching",
+    "PairResult": "mdgd_pyg.frontend.pairwise",
+    "kabsch_batched": "mdgd_pyg.frontend.pairwise",
+    "register_pair": "mdgd_pyg.frontend.pairwise",
+}
 
 __all__ = [
     "ScanFeatures",
@@ -41,3 +51,15 @@ __all__ = [
     "register_pair",
     "kabsch_batched",
 ]
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))

@@ -60,7 +60,7 @@ def _as_points(points, what: str = "points") -> np.ndarray:
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ScanReadError(f"{what}: expected an (N, 3) array, got shape {pts.shape}")
-    from mdgd_pyg.geometry import finite_rows
+    from mdgd_pyg.arrays import finite_rows
 
     pts = pts[finite_rows(pts)]
     if len(pts) < 10:

@@ -14,13 +14,16 @@ from __future__ import annotations
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from mdgd_pyg.errors import MdgdError
 from mdgd_pyg.frontend.descriptors import ScanFeatures
-from mdgd_pyg.frontend.matching import Matches
 from mdgd_pyg.io.sources import ScanSource, load_points
+
+if TYPE_CHECKING:  # torch: the features jobs run without it (docs/architecture.md, background import)
+    from mdgd_pyg.frontend.matching import Matches
 
 __all__ = ["limit_threads", "features_job", "match_job", "register_job", "icp_job", "PairMatch", "PairRegistration"]
 
@@ -36,9 +39,24 @@ def limit_threads(n: int) -> Iterator[None]:
     threads much slower than one (matching once ran 10-20x slower with 2 threads at a load of 5-10): set
     ``feature_threads=1`` there.
     """
-    import open3d as o3d
-    import torch
+    import sys
 
+    import open3d as o3d
+
+    # torch only where it is imported already: the features jobs use none, and importing it here would make them
+    # wait for it (mdgd register imports it on a background thread meanwhile)
+    torch = sys.modules.get("torch")
+    if torch is None or getattr(torch.__spec__, "_initializing", False):  # absent, or another thread imports it
+        old_o3d = o3d.utility.get_max_threads()
+        if old_o3d == int(n):
+            yield
+            return
+        o3d.utility.set_max_threads(int(n))
+        try:
+            yield
+        finally:
+            o3d.utility.set_max_threads(old_o3d)
+        return
     old_torch, old_o3d = torch.get_num_threads(), o3d.utility.get_max_threads()
     if old_torch == old_o3d == int(n):  # nothing to change (jobs on the threads of map_jobs: set once, there)
         yield

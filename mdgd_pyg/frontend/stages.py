@@ -13,7 +13,7 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields
 from functools import partial
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -22,8 +22,10 @@ from mdgd_pyg.errors import ScanReadError
 from mdgd_pyg.frontend.descriptors import ScanFeatures
 from mdgd_pyg.frontend.jobmap import TRIM_EVERY, cached_map_jobs, map_jobs, progress_bar, release_memory, thread_split
 from mdgd_pyg.frontend.jobs import PairMatch, PairRegistration, features_job, match_job, register_job
-from mdgd_pyg.frontend.matching import MATCH_STAT_NAMES, Matches
 from mdgd_pyg.io.sources import ScanSource, load_points, source_digest
+
+if TYPE_CHECKING:  # torch: reading and the features need none (docs/architecture.md, background import)
+    from mdgd_pyg.frontend.matching import Matches
 
 # map_jobs, thread_split, cached_map_jobs, progress_bar, release_memory and TRIM_EVERY live in frontend.jobmap (which
 # frontend.retrieval imports without this module); they are re-exported here for the callers that import them from here
@@ -183,7 +185,7 @@ def match_scene_pairs(features: Sequence[ScanFeatures], pairs: Sequence[Pair], v
     matching, the strong partners of each scan's strong partners by the count score are matched too
     (:func:`~mdgd_pyg.frontend.retrieval.grow_matches`), for up to ``GROW_ROUNDS`` rounds or until no pair is added
     (docs/method.md §16.1). The matched pairs are the keys of the returned dict (sorted when ``grow``)."""
-    from mdgd_pyg.frontend.matching import count_overlap_score, ecdf_thresholds, match_statistics
+    from mdgd_pyg.frontend.matching import MATCH_STAT_NAMES, count_overlap_score, ecdf_thresholds, match_statistics
 
     n = len(features)
     # the matches do not depend on the threads; one-thread jobs on threads here: 2x faster than 2 torch threads a job

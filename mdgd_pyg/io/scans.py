@@ -28,8 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mdgd_pyg.arrays import finite_rows
 from mdgd_pyg.errors import FormatError, ScanReadError
-from mdgd_pyg.geometry import finite_rows, make_se3, quaternion_to_matrix
 
 __all__ = ["Scan", "SCAN_SUFFIXES", "read_scan", "read_scan_data", "write_ply", "read_stanford_conf",
            "scan_display_names"]
@@ -525,6 +525,8 @@ def read_stanford_conf(path: str | Path) -> dict[str, np.ndarray]:
     bunny: the obvious ``R(q) p + t`` aligns none of its overlapping pairs. The ``camera`` line (a viewpoint)
     is ignored.
     """
+    from mdgd_pyg.geometry import make_se3, quaternion_to_matrix  # torch: not needed to read scans
+
     path = Path(path)
     try:
         text = path.read_text()

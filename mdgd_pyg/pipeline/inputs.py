@@ -79,7 +79,7 @@ def as_points(arr: Any, name: str) -> np.ndarray:
     pts = np.asarray(arr, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ScanReadError(f"{name}: expected an array of shape (K, 3), got {pts.shape}")
-    from mdgd_pyg.geometry import finite_rows
+    from mdgd_pyg.arrays import finite_rows
 
     finite = finite_rows(pts)
     if not finite.any():

@@ -63,10 +63,14 @@ def _warn(notes: Sequence[str]) -> None:
 
 def _check(scans: Sequence[Any], config: PipelineConfig, **per_scan: Sequence | None) -> None:
     """Fail before any work: an unknown synchroniser, or per-scan inputs of the wrong length."""
-    from mdgd_pyg.sync import METHODS
+    from mdgd_pyg.config import SYNC_METHODS
 
-    if config.sync not in METHODS:
-        raise GraphError(f"unknown synchronisation method {config.sync!r}; choose one of {', '.join(sorted(METHODS))}")
+    if config.sync not in SYNC_METHODS:
+        from mdgd_pyg.sync import METHODS  # torch and PyG: only for a method added with register_method
+
+        if config.sync not in METHODS:
+            raise GraphError(f"unknown synchronisation method {config.sync!r}; choose one of "
+                             f"{', '.join(sorted(METHODS))}")
     for what, seq in per_scan.items():
         if seq is not None and len(seq) != len(scans):
             raise ValueError(f"{len(seq)} {what} for {len(scans)} scans; give one per scan")
@@ -357,6 +361,12 @@ def _result(scans, inputs, feats, voxel: float, config: PipelineConfig, cache, m
     )  # fmt: skip
 
 
+def _preload_sync_model() -> None:
+    from mdgd_pyg.sync.learned import preload_default_sync_model
+
+    preload_default_sync_model()
+
+
 def register_scans(
     scans: Sequence[Any],
     config: PipelineConfig | None = None,
@@ -403,16 +413,16 @@ def register_scans(
         GraphError: an unknown synchroniser, or no pair could be registered at all.
     """
     # Every warning is issued here (_warn's stacklevel names the caller's line), in the order the stages find them.
-    from mdgd_pyg.pipeline import stages
+    # No torch before the features stage: mdgd register imports it on a background thread meanwhile (preload).
+    from mdgd_pyg import preload
     from mdgd_pyg.pipeline.inputs import read_inputs
 
     config, cache, viewpoints, ground_truth = _settle(scans, config, settings, names, features, viewpoints, cache,
                                                       ground_truth)
     times, t_all = _StageTimes(), time.perf_counter()
-    if config.sync == "mdgd":  # the network builds while the scans are read (a one-off 0.3 s per process)
-        from mdgd_pyg.sync.learned import preload_default_sync_model
-
-        preload_default_sync_model()
+    background = preload.running()
+    if config.sync == "mdgd" and not background:  # the network builds while the scans are read (0.3 s a process)
+        _preload_sync_model()
     with times("read"):  # each input read, checked and measured (voxel size, spacing), then only its path kept
         inputs = read_inputs(scans, names, config.on_bad_input, measure=features is None or config.fine == "joint",
                              executor=executor, threads=config.job_threads(executor), progress=config.progress)
@@ -422,6 +432,10 @@ def register_scans(
         inputs, feats, voxel, keys, notes, spacing = _features(inputs, scans, config, features, viewpoints, executor,
                                                                cache)
         _warn(notes)
+    if background:  # the stages from here on use torch: let its import finish first (see mdgd_pyg.preload)
+        preload.wait()
+        if config.sync == "mdgd":  # the network builds while the pairs are matched
+            _preload_sync_model()
     n = len(feats)
     m = _match_and_register(feats, voxel, keys, config, executor, cache, times)
     link_notes = _link_notes(inputs.names, m.registered)
@@ -431,6 +445,8 @@ def register_scans(
         g = _refine_pairs(g, feats, m, voxel, config, executor, times)
     g, verify_notes = _verify(g, feats, m, voxel, config, inputs.names, times)
     _warn(verify_notes)
+    from mdgd_pyg.pipeline import stages
+
     component = stages.components(n, g.used)
     placed = np.bincount(component, minlength=n)[component] >= 2
     poses = g.poses
