@@ -67,9 +67,11 @@ t0 = time.perf_counter()
 sys.path.insert(0, sys.argv[1])
 from pathlib import Path
 import bench_real
-paths = sorted(Path(sys.argv[2]).glob("cloud_bin_*.ply"))
+paths = sorted(Path(sys.argv[2]).glob("cloud_bin_*.ply")) if len(sys.argv) < 4 else \
+    [Path(ln) for ln in Path(sys.argv[2]).read_text().splitlines() if ln]
+voxel = float(sys.argv[3]) if len(sys.argv) > 3 else 0.05
 t1 = time.perf_counter()
-P, t = bench_real.open3d_multiway(paths, 0.05, 0)
+P, t = bench_real.open3d_multiway(paths, voxel, 0)
 print("O3D", time.perf_counter() - t0, t1 - t0, t["total"], flush=True)
 """
 
@@ -124,6 +126,89 @@ def bench_open3d(repeats: int) -> dict[str, list[float]]:
         rows["wall"].append(wall)
         rows["imports"].append(float(t_imp))
         rows["recipe"].append(float(t_recipe))
+    return rows
+
+
+# ------------------------------------------------------------------------------ CLI vs the recipe, per set
+SETS = ("kitchen6", "bunny", "kitchen20", "lidar")
+RECIPE_VOXEL = {"kitchen6": 0.05, "kitchen20": 0.05, "bunny": 0.003, "lidar": 0.5}  # bench_real.KINDS
+
+
+def set_paths(name: str) -> list[Path] | None:
+    """The scan files of a set (``None`` when its data is absent)."""
+    from mdgd_pyg.datasets import load_bunny, load_kitchen_scene, load_lidar_sequence
+    from mdgd_pyg.errors import MdgdError
+
+    try:
+        if name == "kitchen6":
+            return sorted(KITCHEN.glob("cloud_bin_*.ply"), key=lambda p: int(p.stem.split("_")[-1])) or None
+        if name == "kitchen20":
+            return list(load_kitchen_scene(DATA, n=20).paths)
+        if name == "bunny":
+            return list(load_bunny(DATA / "stanford_bunny").paths)
+        if name == "lidar":
+            return list(load_lidar_sequence(DATA / "balm_lidar_scans0-88").paths)
+    except (MdgdError, OSError):
+        return None
+    raise ValueError(f"unknown set {name!r}")
+
+
+def cli_wall(paths: list[Path], background: bool) -> tuple[float, str]:
+    """Wall time of ``mdgd register FILES --out TMP --quiet`` in a fresh process (background import on or off)."""
+    env = {**_env(ROOT), "MDGD_BACKGROUND_IMPORT": "1" if background else "0"}
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [sys.executable, "-m", "mdgd_pyg.cli", "register", *map(str, paths), "--out", str(Path(tmp) / "out"),
+               "--quiet"]
+        wall, stdout = _wall(cmd, env, ROOT)
+    placed = next((ln.split()[1] for ln in stdout.splitlines() if ln.startswith("registered ")), "?")
+    return wall, placed
+
+
+def recipe_wall(paths: list[Path], voxel: float, limit: float) -> float | None:
+    """Wall time of Open3D's multiway recipe in a fresh process, ``None`` when it did not finish in ``limit`` s."""
+    with tempfile.NamedTemporaryFile("w", suffix=".txt", delete=False) as f:
+        f.write("\n".join(map(str, paths)))
+    try:
+        cmd = [sys.executable, "-c", _OPEN3D, str(ROOT / "benchmarks"), f.name, str(voxel)]
+        t = time.perf_counter()
+        try:
+            proc = subprocess.run(cmd, capture_output=True, text=True, env=_env(ROOT), cwd=ROOT, timeout=limit)
+        except subprocess.TimeoutExpired:
+            return None
+        if proc.returncode != 0:
+            raise RuntimeError(f"Open3D recipe exit {proc.returncode}: {proc.stderr[-2000:]}")
+        return time.perf_counter() - t
+    finally:
+        os.unlink(f.name)
+
+
+def bench_sets(names: list[str], repeats: int, big_repeats: int, limit: float, no_background: list[str]) -> list[str]:
+    """One table row per set: CLI wall (background import on; off too for the sets in ``no_background``) and the
+    recipe's, interleaved repeat by repeat."""
+    rows = ["| set | scans | repeats | mdgd register (placed) | same, MDGD_BACKGROUND_IMPORT=0 "
+            "| Open3D multiway recipe "
+            "| recipe / mdgd |", "|---|---|---|---|---|---|---|"]
+    for name in names:
+        paths = set_paths(name)
+        if paths is None:
+            rows.append(f"| {name} | - | - | data absent | - | - | - |")
+            continue
+        r = repeats if name in ("kitchen6", "bunny") else big_repeats
+        on, off, rec, placed = [], [], [], "?"
+        for _ in range(r):
+            w, placed = cli_wall(paths, True)
+            on.append(w)
+            if name in no_background:
+                off.append(cli_wall(paths, False)[0])
+            rec.append(recipe_wall(paths, RECIPE_VOXEL[name], limit))
+        done = [x for x in rec if x is not None]
+        rec_s = (_stats(done) if len(done) == len(rec) else
+                 f"did not finish in {limit:g} s" + (f" ({len(rec) - len(done)} of {len(rec)})" if done else ""))
+        ratio = (f"{statistics.median(done) / statistics.median(on):.2f}" if len(done) == len(rec)
+                 else f"> {limit / statistics.median(on):.2f}")
+        rows.append(f"| {name} | {len(paths)} | {r} | {_stats(on)} ({placed}/{len(paths)}) | "
+                    f"{_stats(off) if off else '-'} | {rec_s} | {ratio} |")
+        print(rows[-1], flush=True)
     return rows
 
 
@@ -182,7 +267,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--baseline", type=Path, default=None, help="another checkout to time the same way")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "cli.md")
     ap.add_argument("--skip-open3d", action="store_true")
+    ap.add_argument("--sets", nargs="*", default=None, metavar="SET",
+                    help=f"only the CLI-vs-recipe table on these sets ({', '.join(SETS)}), written as a new dated "
+                         "section at the top of --out (the old content kept below)")
+    ap.add_argument("--big-repeats", type=int, default=1, help="repeats on kitchen20 and lidar (default 1)")
+    ap.add_argument("--recipe-limit", type=float, default=600.0,
+                    help="seconds before the Open3D recipe is stopped and reported as not finished (default 600)")
+    ap.add_argument("--no-background-on", nargs="*", default=["kitchen6", "bunny"], metavar="SET",
+                    help="sets also timed with MDGD_BACKGROUND_IMPORT=0 (default kitchen6 bunny)")
     args = ap.parse_args(argv)
+    if args.sets is not None:
+        return main_sets(args)
     if not KITCHEN.is_dir():
         print(f"no kitchen fragments in {KITCHEN}", file=sys.stderr)
         return 2
@@ -221,6 +316,31 @@ def main(argv: list[str] | None = None) -> int:
         print(lines[-1], flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("\n".join(lines) + "\n")
+    print(f"wrote {args.out}")
+    return 0
+
+
+def main_sets(args) -> int:
+    """``--sets``: the CLI-vs-recipe table as a new dated section at the top of ``--out``."""
+    names = args.sets or list(SETS)
+    load0 = os.getloadavg()
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT).stdout
+    t0 = time.perf_counter()
+    rows = bench_sets(names, args.repeats, args.big_repeats, args.recipe_limit, args.no_background_on)
+    load1 = os.getloadavg()
+    stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    cmd = ("OMP_NUM_THREADS=" + os.environ.get("OMP_NUM_THREADS", "1") + " PYTHONPATH=. python benchmarks/bench_cli.py "
+           + " ".join(sys.argv[1:]))
+    lines = [f"# CLI wall time against Open3D's multiway recipe ({stamp}, commit {commit.strip()})", "",
+             f"`{cmd}`", "",
+             f"Seconds of wall time, min / median of the repeats, each a fresh process, interleaved set by set "
+             f"({os.cpu_count()} cores, shared; load average {load0[0]:.1f} at the start, {load1[0]:.1f} at the "
+             f"end; {time.perf_counter() - t0:.0f} s in all). mdgd: `mdgd register FILES --out DIR --quiet` "
+             "(defaults: learned sync, joint fine stage); the recipe: `bench_real.open3d_multiway` at its voxel "
+             "per set (kitchen 5 cm, bunny 3 mm, LiDAR 0.5 m), stopped after --recipe-limit.", "", *rows, ""]
+    old = args.out.read_text() if args.out.is_file() else ""
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text("\n".join(lines) + "\n" + old)
     print(f"wrote {args.out}")
     return 0
 
