@@ -256,7 +256,7 @@ def run(args) -> int:
     if not inputs:
         print("mdgd register: error: no scan files found in " + ", ".join(map(str, args.scans)), file=sys.stderr)
         return EXIT_FATAL
-    from mdgd_pyg import preload
+    import mdgd_pyg.preload as preload
 
     preload.start()  # torch and PyG import while the scans are read and described (docs/architecture.md)
     try:

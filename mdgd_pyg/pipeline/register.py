@@ -414,7 +414,7 @@ def register_scans(
     """
     # Every warning is issued here (_warn's stacklevel names the caller's line), in the order the stages find them.
     # No torch before the features stage: mdgd register imports it on a background thread meanwhile (preload).
-    from mdgd_pyg import preload
+    import mdgd_pyg.preload as preload
     from mdgd_pyg.pipeline.inputs import read_inputs
 
     config, cache, viewpoints, ground_truth = _settle(scans, config, settings, names, features, viewpoints, cache,
