@@ -483,3 +483,32 @@ def test_stacked_normal_equations_equal_the_per_pair_world_frame_ones():
     for key in off0:
         np.testing.assert_allclose(H.off[key], off0[key], atol=1e-10 * np.abs(off0[key]).max())
     np.testing.assert_allclose(stack.residual(P), resid0, atol=1e-12)
+
+
+def test_the_degenerate_test_measures_rotations_by_the_points_rms_lever_arm():
+    """A street scan (ground 10 m across, two walls 8 m apart, a few points of a building 60 m away): its only
+    unconstrained direction is the translation along the street. Rotations scaled by the RMS distance of its points
+    find exactly that; scaled by half the bounding box's diagonal (the rule before), the far points make the tilts
+    look unconstrained too."""
+    from mdgd_pyg.fine.clouds import ScanPyramid
+    from mdgd_pyg.fine.joint import _degenerate_prior, _lever_arm
+
+    rng = np.random.default_rng(0)
+    ground = np.c_[rng.uniform(-5, 5, (4000, 2)), np.zeros(4000)]
+    walls = np.c_[rng.choice([-4.0, 4.0], 2000), rng.uniform(-5, 5, 2000), rng.uniform(0, 3, 2000)]
+    far = np.c_[rng.uniform(55, 60, 50), rng.uniform(-5, 5, 50), rng.uniform(0, 10, 50)]
+    normals = np.r_[np.tile([0.0, 0.0, 1.0], (len(ground), 1)), np.tile([1.0, 0.0, 0.0], (len(walls), 1))]
+    surfaces = np.r_[ground, walls]
+    J = np.c_[np.cross(surfaces, normals), normals]  # point-to-plane rows over xi = (omega, v)
+    H = J.T @ J
+    points = np.r_[surfaces, far]
+    lo, hi = points.min(0), points.max(0)
+    half_diagonal = float(np.linalg.norm(hi - lo) / 2)
+    pyramid = ScanPyramid(points=(points.astype(np.float32),), normals=(None,), radius=half_diagonal)
+    centre = points.mean(0)
+
+    _, axes = _degenerate_prior(H, centre, _lever_arm(pyramid), 1e-2)
+    assert [kind for kind, _ in axes] == ["translation along"]
+    assert abs(axes[0][1][1]) > 0.99  # along the street (y)
+    _, old_axes = _degenerate_prior(H, centre, pyramid.radius, 1e-2)
+    assert sum(kind == "rotation about" for kind, _ in old_axes) >= 1

@@ -29,8 +29,8 @@ At each resolution ``s`` of :func:`~mdgd_pyg.fine.clouds.fine_scales` and each i
 Safeguards: a scan with no correspondence at a resolution keeps its pose there; a scan whose normal equations
 are degenerate along some directions (a plane: in-plane translations and the rotation about its normal; a line)
 has those directions held (a stiff prior on the step's components along the weak eigenvectors of its 6x6 block,
-rotations measured about the scan's centre and scaled by its radius); and the stage as a whole is undone if the
-finest-level objective at the result is higher than at the global poses.
+rotations measured about the scan's centre and scaled by its points' RMS distance from it); and the stage as a
+whole is undone if the finest-level objective at the result is higher than at the global poses.
 """
 
 from __future__ import annotations
@@ -371,11 +371,27 @@ def _normal_equations(st: _Stack, P: np.ndarray, n: int, c: float):
     return _Hessian(Hd, off), g, cost
 
 
+def _lever_arm(pyramid: ScanPyramid) -> float:
+    """The RMS distance of a scan's coarsest-level points (voxel centroids, so spread as its surfaces are, not as
+    its sensor's density) from their mean; its ``radius`` (half the bounding box's diagonal) when that is zero.
+
+    The degenerate test scales rotations by it. Half the diagonal over-states how far a rotation moves most points
+    of a scan whose extent is set by a few far ones: on the outdoor LiDAR half (about 80 m across, most surfaces
+    within 20 m) it flagged 25 of 30 scans' tilts as unconstrained on a result within 0.5 deg of the GT
+    (docs/method.md §15.3)."""
+    p = np.asarray(pyramid.points[0], dtype=np.float64)
+    if len(p) == 0:
+        return float(pyramid.radius)
+    rms = float(np.sqrt(((p - p.mean(0)) ** 2).sum(1).mean()))
+    return rms if rms > 0 else float(pyramid.radius)
+
+
 def _degenerate_prior(Hkk: np.ndarray, centre: np.ndarray, radius: float, ratio: float):
     """The weak directions of one scan's 6x6 block: ``(prior (6, 6) to add, [(kind, world axis), ...])``.
 
-    The block is re-expressed with rotations about the scan's ``centre`` and scaled by its ``radius`` (so a
-    rotation and a translation that move the scan's points equally weigh the same), then eigen-decomposed."""
+    The block is re-expressed with rotations about the scan's ``centre`` and scaled by ``radius``, the RMS distance
+    of its points from that centre (:func:`_lever_arm`; so a rotation and a translation that move the scan's points
+    equally, in RMS, weigh the same), then eigen-decomposed."""
     A = np.eye(6)  # xi_origin = A xi_centre: v_origin = v_centre + centre x omega
     m = centre
     A[3:, :3] = np.array([[0, -m[2], m[1]], [m[2], 0, -m[0]], [-m[1], m[0], 0]])
@@ -498,6 +514,7 @@ class _Run:
     touched: np.ndarray
     weak: dict
     pool: object = None
+    lever: np.ndarray | None = None  # (N,) each scan's _lever_arm, for the degenerate test
     accepted: int = 0
     rejected: int = 0
 
@@ -568,7 +585,7 @@ def _hold_degenerate(run: _Run, H: _Hessian, P: np.ndarray, free: np.ndarray, ce
     about its centre ``centres[k] (3,)`` placed by ``P (N, 4, 4)``), and record them in ``run.weak``."""
     for k in np.flatnonzero(free):
         centre_k = P[k, :3, :3] @ centres[k] + P[k, :3, 3]
-        prior, axes = _degenerate_prior(H.diag[k], centre_k, run.pyramids[k].radius, run.cfg.degenerate)
+        prior, axes = _degenerate_prior(H.diag[k], centre_k, run.lever[k], run.cfg.degenerate)
         if prior is not None:
             H.diag[k] += prior
             run.weak[k] = axes
@@ -756,7 +773,8 @@ def joint_refine(pyramids: Sequence[ScanPyramid], poses: np.ndarray, scales: Seq
     fixed = np.zeros(n, dtype=bool)
     fixed[list(roots)] = True
     run = _Run(pyramids, cfg, np.asarray(group), np.asarray(placed, dtype=bool), fixed,
-               np.array([p.radius for p in pyramids]), np.zeros(n, dtype=bool), {})
+               np.array([p.radius for p in pyramids]), np.zeros(n, dtype=bool), {},
+               lever=np.array([_lever_arm(p) for p in pyramids]))
     if threads > 1:
         from concurrent.futures import ThreadPoolExecutor
 
