@@ -36,6 +36,8 @@ __all__ = [
     "matrix_to_rotation_6d",
     "quaternion_to_matrix",
     "matrix_to_quaternion",
+    "quaternion_multiply",
+    "quaternion_conjugate",
     "skew",
     "so3_exp",
     "so3_log",
@@ -187,6 +189,26 @@ def matrix_to_quaternion(R: Tensor) -> Tensor:
     q = torch.gather(cand, -2, best[..., None, None].expand(best.shape + (1, 4))).squeeze(-2)
     q = q / q.norm(dim=-1, keepdim=True).clamp_min(_eps(q))
     return torch.where(q[..., 3:4] < 0, -q, q)
+
+
+@_numpy_compat
+def quaternion_multiply(a: Tensor, b: Tensor) -> Tensor:
+    """Hamilton product ``a ⊗ b`` of ``(x, y, z, w)`` quaternions, ``(..., 4) x (..., 4) -> (..., 4)``: the
+    quaternion of ``R(a) @ R(b)`` (up to sign). Not normalised."""
+    ax, ay, az, aw = a.unbind(-1)
+    bx, by, bz, bw = b.unbind(-1)
+    return torch.stack((
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+        aw * bw - ax * bx - ay * by - az * bz,
+    ), -1)
+
+
+@_numpy_compat
+def quaternion_conjugate(q: Tensor) -> Tensor:
+    """``(x, y, z, w) -> (-x, -y, -z, w)``: the quaternion of ``R(q)^T`` for a unit ``q``."""
+    return torch.cat((-q[..., :3], q[..., 3:]), -1)
 
 
 # ---------------------------------------------------------------------------------------------------------------

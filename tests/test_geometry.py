@@ -328,3 +328,10 @@ def test_column_bounds_and_finite_rows_equal_numpys_row_reductions():
     bad[[3, 70, 71]] = [[np.nan, 0, 0], [0, 0, np.inf], [-np.inf, np.nan, 1]]
     ok = finite_rows(bad)
     assert np.array_equal(ok, np.isfinite(bad).all(1)) and ok.sum() == len(bad) - 3
+
+
+def test_quaternion_product_is_the_matrix_product_and_the_conjugate_its_transpose():
+    A, B = G.random_rotation(6), G.random_rotation(6)
+    qa, qb = G.matrix_to_quaternion(A), G.matrix_to_quaternion(B)
+    assert torch.allclose(G.quaternion_to_matrix(G.quaternion_multiply(qa, qb)), A @ B, atol=1e-12)
+    assert torch.allclose(G.quaternion_to_matrix(G.quaternion_conjugate(qa)), A.transpose(1, 2), atol=1e-12)
