@@ -27,7 +27,7 @@ AUTO_ALL_PAIRS = 60  # candidates="auto": every pair is matched up to this many 
 # the pipeline checks a name against them before any work without importing torch and PyG; another name is looked
 # up in mdgd_pyg.sync.METHODS (methods added with register_method).
 SYNC_METHODS = ("mdgd", "lits", "lits-rot", "spectral", "eig-se3", "hr-irls", "rotavg", "l1-irls", "hara", "gtsam",
-                "shonan")
+                "shonan", "mdgd-rot")
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("graph", type=Path, help="pose graph: .g2o / TORO .graph/.txt, or a torch.save'd PoseGraph .pt")
     p.add_argument("--method", default="hr-irls",
                    help="eig-se3, spectral, rotavg, l1-irls, hr-irls (default), hara, gtsam, shonan, lits, mdgd (the "
-                        "learned synchroniser, see --confidence), or a registered one")
+                        "learned synchroniser, see --confidence), mdgd-rot (learned, for camera rotation graphs), or "
+                        "a registered one")
     p.add_argument("--out", type=Path, required=True, help="output folder (created)")
     p.add_argument("--opt", action="append", default=[], metavar="KEY=VALUE",
                    help="method option, e.g. --opt iters=100 --opt loss=\"'none'\" (Python literal values)")

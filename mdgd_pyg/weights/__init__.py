@@ -16,8 +16,8 @@ import torch
 
 from mdgd_pyg.errors import FormatError
 
-__all__ = ["WEIGHTS_DIR", "load_pretrained", "load_overlap_net", "load_sync_net", "predict_overlap", "provenance",
-           "default_overlap_net", "set_default_overlap_net", "measurement_model"]
+__all__ = ["WEIGHTS_DIR", "load_pretrained", "load_overlap_net", "load_sync_net", "load_rot_net", "predict_overlap",
+           "provenance", "default_overlap_net", "set_default_overlap_net", "measurement_model"]
 
 WEIGHTS_DIR = Path(__file__).resolve().parent
 
@@ -48,6 +48,14 @@ def load_sync_net(path: str | Path | None = None):
     from mdgd_pyg.nn.sync_net import MotionSyncNet
 
     return _load(Path(path) if path is not None else WEIGHTS_DIR / "sync.pt", MotionSyncNet)
+
+
+def load_rot_net(path: str | Path | None = None):
+    """The shipped (or the given) :class:`~mdgd_pyg.nn.RotationSyncNet` (``rot.pt``, provenance in
+    ``rot_provenance.json``), in eval mode."""
+    from mdgd_pyg.nn.rot_net import RotationSyncNet
+
+    return _load(Path(path) if path is not None else WEIGHTS_DIR / "rot.pt", RotationSyncNet)
 
 
 def load_pretrained(directory: str | Path | None = None):
