@@ -11,8 +11,9 @@ Built from the library's MDGD layers: per round (``rounds`` rounds with shared w
    ``steps`` Gauss-Newton steps of weighted rotation averaging move every camera: with the residual
    ``ω_e = log(R_i R_ij R_j^T)`` and the world-frame update ``R_k <- exp([x_k]) R_k``, ``x`` minimises
    ``Σ_e w_e |x_j - x_i - ω_e|^2 + λ |x|^2`` (the linearisation of docs/method.md §11.6), solved by
-   ``cg_iters`` Jacobi-preconditioned conjugate-gradient iterations on the weighted graph Laplacian (``λ`` =
-   1e-4 x the mean weighted degree fixes the gauge softly). Every operation is differentiable, so the weights are trained end to end on the rotations' errors.
+   ``cg_iters`` Jacobi-preconditioned conjugate-gradient iterations on the weighted graph Laplacian
+   (``λ`` = 1e-4 x the mean weighted degree fixes the gauge softly). Every operation is differentiable, so the
+   weights are trained end to end on the rotations' errors.
 
 Quaternions are ``(x, y, z, w)`` (:mod:`mdgd_pyg.geometry`), rotations scan -> world (library convention,
 ``R_j = R_i R_ij``). The output is in the initial estimate's gauge.
