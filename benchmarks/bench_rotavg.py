@@ -44,6 +44,7 @@ VARIANTS = (
     ("mdgd", {"polish": 20}, "mdgd + 20-round IRLS polish"),
     ("mdgd-rot", {"polish": 20}, "mdgd-rot + 20-round IRLS polish"),
     ("mdgd-rot", {"init": "hara"}, "mdgd-rot from hara"),
+    ("mdgd-rot", {"model": "untrained"}, "mdgd-rot with its head at zero (L1/2 IRLS by Gauss-Newton steps)"),
 )
 # Published 1DSfM Ellis Island rows (mean / median deg), as ../shared/data/rotavg_1dsfm/README.md quotes them:
 # (method, mean, median, seconds (None: not given), source, alignment the source used), as printed.
@@ -85,6 +86,10 @@ def run(graph, method, opts, starved=None):
     from mdgd_pyg.metrics import rotation_errors_aligned
     from mdgd_pyg.sync import synchronize
 
+    if opts.get("model") == "untrained":  # the network's head starts at zero: the gate is 1/2 on every edge
+        from mdgd_pyg.nn import RotationSyncNet
+
+        opts = {**opts, "model": RotationSyncNet().eval()}
     t0 = time.perf_counter()
     P = synchronize(graph, method, **opts).numpy()
     dt = time.perf_counter() - t0
@@ -121,7 +126,7 @@ def run_synthetic(count: int, methods, seed: int = 200_000) -> list[str]:
         g = neurora_pose_graph(sfm_view_graph(rng, **st))
         sizes.append((st["n"], int(g.edge_index.shape[1])))
         for m in methods:
-            r = run(g, m, {})
+            r = run(g, "mdgd-rot", {"model": "untrained"}) if m == "mdgd-rot-untrained" else run(g, m, {})
             res[m].append((*r["cg-median"][:2], r["s"]))
         print(f"synthetic {k}: n {st['n']} E {sizes[-1][1]} " + ", ".join(
             f"{m} {res[m][-1][0]:.2f}/{res[m][-1][1]:.2f}" for m in methods), flush=True)
@@ -152,7 +157,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-variants", action="store_true")
     ap.add_argument("--synthetic", type=int, default=0, metavar="K",
                     help="also score --synthetic-methods on K held-out synthetic 1DSfM-like graphs")
-    ap.add_argument("--synthetic-methods", nargs="+", default=["l1-irls", "rotavg", "hara", "mdgd-rot"])
+    ap.add_argument("--synthetic-methods", nargs="+",
+                    default=["l1-irls", "rotavg", "hara", "mdgd-rot", "mdgd-rot-untrained"],
+                    help="methods of the synthetic table; mdgd-rot-untrained is mdgd-rot with its head at zero")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)
     if args.onedsfm is None and not ELLIS.exists():
