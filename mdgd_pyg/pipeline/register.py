@@ -116,6 +116,8 @@ def _median_spacing(inputs) -> float | None:
 
 def _records(pairs, stats, score, chosen, registered, transforms) -> list[PairRecord]:
     """One :class:`PairRecord` per candidate pair, from the stages' outputs."""
+    from mdgd_pyg.pipeline.stages import REVOTED
+
     chosen, bridges = set(chosen), set(registered.bridges)
     out = []
     for i, j in pairs:
@@ -127,7 +129,8 @@ def _records(pairs, stats, score, chosen, registered, transforms) -> list[PairRe
             flag = registered.flags[p]
             ok = flag in ("", "pruned")
             rec = replace(rec, T_ij=transforms.get(p, r.T), icr=r.icr, ipr=r.ipr, n_inliers=r.n_inliers, ok=ok,
-                          residual=r.residual if ok else None, flag=flag, free_space=r.free_space)
+                          residual=r.residual if ok else None, flag=flag, free_space=r.free_space,
+                          revoted=r.reason == REVOTED)
         out.append(rec)
     return out
 

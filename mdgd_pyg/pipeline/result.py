@@ -23,7 +23,8 @@ class PairRecord:
     ``bridge``: registered to join groups the top-k pairs left apart. ``residual``: median NN distance
     (``graph="pruned"`` only). ``free_space``: the fraction of one scan's points that ``T_ij`` puts in the other's
     observed free space (:func:`~mdgd_pyg.frontend.visibility.free_space_violation`; ``None`` unless
-    ``free_space > 0`` and the scans have viewpoints).
+    ``free_space > 0`` and the scans have viewpoints). ``revoted``: RANSAC's pose failed the free-space test and
+    the pose is the translation re-vote's (:func:`~mdgd_pyg.pipeline.stages.revote_conflicts`).
     """
 
     i: int
@@ -41,13 +42,14 @@ class PairRecord:
     bridge: bool = False
     flag: str = "not chosen"
     free_space: float | None = None
+    revoted: bool = False
 
     def as_dict(self, names: Sequence[str] | None = None) -> dict[str, Any]:
         d = {
             "i": self.i, "j": self.j, "n_matches": self.n_matches, "consistency": self.consistency,
             "overlap": self.overlap, "chosen": self.chosen, "icr": self.icr, "ipr": self.ipr,
             "n_inliers": self.n_inliers, "ok": self.ok, "residual": self.residual, "bridge": self.bridge,
-            "flag": self.flag, "free_space": self.free_space,
+            "flag": self.flag, "free_space": self.free_space, "revoted": self.revoted,
             "T_ij": None if self.T_ij is None else np.asarray(self.T_ij).tolist(),
         }  # fmt: skip
         if names is not None:

@@ -8,7 +8,7 @@ work runs as the jobs of :mod:`mdgd_pyg.frontend.jobs` through :mod:`mdgd_pyg.fr
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -25,8 +25,8 @@ from mdgd_pyg.geometry import geodesic_angle, se3_inverse
 from mdgd_pyg.graph.construction import components, k_eff
 
 __all__ = ["NEEDS_OVERLAP_ESTIMATE", "candidate_pairs", "overlap_scores", "choose_pairs", "pair_flag",
-           "RegisteredPairs", "register_pairs", "verify_links", "components", "pose_graph", "synchronise", "verify",
-           "refine_pairs", "fine_joint", "fine_quality"]
+           "RegisteredPairs", "register_pairs", "REVOTED", "revote_conflicts", "verify_links", "components",
+           "pose_graph", "synchronise", "verify", "refine_pairs", "fine_joint", "fine_quality"]
 
 # Synchronisers whose edge_conf overlap column must be an overlap estimate (the OverlapNet's), not a ranking.
 NEEDS_OVERLAP_ESTIMATE = ("mdgd",)
@@ -184,10 +184,59 @@ def register_pairs(features: Sequence[ScanFeatures], matches: dict[Pair, Matches
     calibration = calibrate_free_space(regs, config) if config.measures_free_space() else None
     config = config.replace(free_space=calibration.threshold if calibration else 0.0)
     flags = {p: pair_flag(r, config, voxel_size) for p, r in regs.items()}
+    regs, flags = revote_conflicts(features, matches, regs, flags, voxel_size, config, executor)
     out = RegisteredPairs(regs, flags, free_space=calibration)
     if config.graph == "sparse" and config.bridge:
         out = _bridge(out, features, matches, chosen, score, voxel_size, config, cache, keys)
     return verify_links(len(features), out, chosen, config, voxel_size)
+
+
+#: the reason of a registration that :func:`revote_conflicts` replaced
+REVOTED = "translation re-voted"
+
+
+def revote_conflicts(features: Sequence[ScanFeatures], matches: dict[Pair, Matches],
+                     regs: dict[Pair, PairRegistration], flags: dict[Pair, str], voxel_size: float,
+                     config: PipelineConfig, executor: Any = None, only: Sequence[Pair] | None = None,
+                     ) -> tuple[dict[Pair, PairRegistration], dict[Pair, str]]:
+    """Give each pair the free-space test rejected a second chance at its pose's rotation (docs/method.md §23).
+
+    The translation is re-voted from the pair's matches (:func:`~mdgd_pyg.frontend.revote.revote_translation`);
+    the candidate with the most inliers among those with at least ``config.min_inliers`` inliers and a measured
+    violation within the threshold replaces the registration (reason :data:`REVOTED`), so the pair
+    enters the graph as any other. ``only``: re-vote just these pairs (the bridges, one at a time). Returns new
+    ``regs`` and ``flags`` (the inputs are not edited)."""
+    todo = [p for p in (only if only is not None else sorted(flags)) if flags.get(p) == "free-space conflict"]
+    if not todo:
+        return regs, flags
+    threshold = _threshold(config)
+    items = [(features[i], features[j], matches[(i, j)], regs[(i, j)].T, voxel_size) for i, j in todo]
+    pool = config.job_threads() if executor is None else 1
+    found = map_jobs(_revote_job, items, executor, False, "re-vote", pool)
+    regs, flags = dict(regs), dict(flags)
+    for p, cands in zip(todo, found, strict=True):
+        good = [c for c in cands if c.n_inliers >= config.min_inliers and c.free_space is not None
+                and 0 < c.free_space <= threshold]
+        if good:
+            c = max(good, key=lambda c: c.n_inliers)
+            residual = regs[p].residual
+            if config.graph == "pruned":
+                from mdgd_pyg.frontend.pairwise import median_nn_distance
+
+                residual = median_nn_distance(features[p[1]].points, features[p[0]].points, c.T,
+                                              max_dist=config.prune_range_voxels * voxel_size)
+            regs[p] = replace(regs[p], T=c.T, icr=c.icr, ipr=c.ipr, n_inliers=c.n_inliers, ok=True,
+                              reason=REVOTED, residual=residual, free_space=c.free_space)
+            flags[p] = pair_flag(regs[p], config, voxel_size)
+    return regs, flags
+
+
+def _revote_job(feat_a, feat_b, m, T, voxel_size):
+    from mdgd_pyg.frontend.jobs import limit_threads
+    from mdgd_pyg.frontend.revote import revote_translation
+
+    with limit_threads(1):
+        return revote_translation(feat_a, feat_b, m, T, voxel_size)
 
 
 #: :func:`verify_links`: a pair is strong from this many times ``config.min_inliers`` RANSAC inliers; links between
@@ -294,6 +343,7 @@ def _bridge(done: RegisteredPairs, features, matches, chosen: Sequence[Pair], sc
             for p in cand:
                 regs.update(register_scene_pairs(features, matches, [p], voxel_size, quiet, cache=cache, keys=keys))
                 flags[p] = pair_flag(regs[p], config, voxel_size)
+                regs, flags = revote_conflicts(features, matches, regs, flags, voxel_size, config, only=[p])
                 if flags[p] == "":
                     added.append(p)
                     joined = True
