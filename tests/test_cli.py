@@ -172,3 +172,22 @@ def test_a_folder_expands_in_natural_order(tmp_path):
     for name in ("full12.pcd", "full3.pcd", "full0.pcd", "notes.md", "Full100.pcd"):
         (tmp_path / name).write_text("")
     assert [p.name for p in expand_inputs([tmp_path])] == ["full0.pcd", "full3.pcd", "full12.pcd", "Full100.pcd"]
+
+
+def test_summary_names_the_re_voted_pairs(tmp_path, capsys):
+    from dataclasses import replace
+
+    from mdgd_pyg.commands.register import print_summary
+    from mdgd_pyg.pipeline import register_scans
+
+    scans, _ = box_scans(0)
+    result = register_scans(scans, progress=False, fine="off")
+    print_summary(result, [], tmp_path)
+    assert "re-voted" not in capsys.readouterr().out
+    k = next(n for n, p in enumerate(result.pairs) if p.T_ij is not None)
+    result.pairs[k] = replace(result.pairs[k], revoted=True)  # as revote_conflicts marks one (docs/method.md §23)
+    print_summary(result, [], tmp_path)
+    p = result.pairs[k]
+    line = next(ln for ln in capsys.readouterr().out.splitlines() if "re-voted" in ln)
+    assert "1 pair(s)" in line and f"{result.names[p.i]}-{result.names[p.j]}" in line
+    assert result.pairs[k].as_dict()["revoted"] is True

@@ -213,6 +213,11 @@ def print_summary(result, files, out: Path) -> None:
               f"90% {crisp['p90']:.3g} units" + (f" (ground truth: {gt['median']:.3g}, {gt['p90']:.3g})" if gt else ""))
     if result.free_space.get("note"):
         print(result.free_space["note"])
+    revoted = [f"{result.names[p.i]}-{result.names[p.j]}" for p in result.pairs if p.revoted]
+    if revoted:  # docs/method.md §23
+        shown = ", ".join(revoted[:6]) + (f" and {len(revoted) - 6} more" if len(revoted) > 6 else "")
+        print(f"translation re-voted: {len(revoted)} pair(s) the free-space test rejected got a pose that passes "
+              f"it ({shown})")
     if result.unplaced():
         print(f"not placed: {', '.join(result.unplaced())}")
     print(f"outputs in {out}/: {', '.join(sorted(files))}")
