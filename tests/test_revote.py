@@ -139,3 +139,21 @@ def test_revote_conflicts_replaces_only_a_confirmed_candidate(street):
     # A pair with any other flag is left as it is.
     _, flags3 = revote_conflicts(feats, {(0, 1): m}, regs, {(0, 1): "too few inliers"}, 0.1, config)
     assert flags3[(0, 1)] == "too few inliers"
+
+
+def test_a_re_voted_link_is_not_confirmed_by_the_test_that_chose_it():
+    """The free-space test picks the re-voted pose among several candidates, so it cannot also be the second view
+    that confirms a weak link between two groups (verify_links). On a generated floor of four look-alike rooms
+    (100 scans) two cross-room pairs were re-voted and one joined two rooms until this rule (2026-12-24)."""
+    from dataclasses import replace
+
+    from mdgd_pyg.pipeline.stages import RegisteredPairs, verify_links
+
+    strong = [(0, 1), (1, 2), (3, 4), (4, 5)]  # two groups of three
+    regs = {p: PairRegistration(np.eye(4), 0.3, 0.3, 100, True, "", None, 0.01) for p in strong}
+    regs[(2, 3)] = PairRegistration(np.eye(4), 0.05, 0.3, 15, True, "", None, 0.03)  # one weak, clean link
+    flags = dict.fromkeys(regs, "")
+    config = PipelineConfig(free_space=0.05)
+    assert verify_links(6, RegisteredPairs(regs, flags), list(regs), config, 0.1).flags[(2, 3)] == ""
+    regs[(2, 3)] = replace(regs[(2, 3)], reason=REVOTED)
+    assert verify_links(6, RegisteredPairs(regs, flags), list(regs), config, 0.1).flags[(2, 3)] == "unverified link"

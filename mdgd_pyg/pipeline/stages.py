@@ -285,7 +285,8 @@ def verify_links(n: int, registered: RegisteredPairs, chosen: Sequence[Pair], co
         at = X @ centre
         dist = np.linalg.norm(at[:, None, :3] - at[None, :, :3], axis=2)
         agree = (angle <= LINK_AGREE_DEG) & (dist <= LINK_AGREE_VOXELS * voxel_size)
-        seen = np.array([_free_space_verified(regs[p], config) for p in pairs])
+        # a re-voted pose was chosen by the free-space test, so that test cannot also confirm it (§23)
+        seen = np.array([_free_space_verified(regs[p], config) and regs[p].reason != REVOTED for p in pairs])
         support = agree.sum(1) + agree @ seen  # a link the free-space test passed counts as a second view
         weight = agree @ np.array([regs[p].n_inliers for p in pairs])
         best = int(np.lexsort((-weight, -support))[0])  # most support; a tie goes to the agreeing inliers
