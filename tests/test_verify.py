@@ -225,3 +225,22 @@ def test_a_weak_bridge_is_not_confirmed_by_overlap_on_a_plane_alone(shared_struc
     out = verify_solution(P, T, inliers, v, pts, vps, free_space=0.05, strong_inliers=30, measured={(2, 3): 0.01},
                           keypoints=kps, matches=matches, min_inliers=10)
     assert ((2, 3) in out.drop) is (not shared_structure)
+
+
+def test_overwhelming_conflicts_cut_a_join_with_strong_pairs():
+    """Two look-alike rooms joined by strong pairs (docs/method.md §23.1): heavy conflicts between the two sides
+    cut the join whatever its pairs, when there are enough of them and each side keeps 3 scans."""
+    from mdgd_pyg.graph.verify import STRONG_CUT_CONFLICTS, _overwhelming_cut
+
+    inside = [(0, 1), (1, 2), (2, 3), (0, 2), (4, 5), (5, 6), (6, 7), (4, 6)]
+    across = [(1, 5), (3, 7)]  # strong, consistent: what look-alike rooms give
+    inliers = {**dict.fromkeys(inside, 200), **dict.fromkeys(across, 40)}
+    pairs = inside + across
+    heavy = [(0.6, 0, 4), (0.4, 0, 6), (0.3, 2, 6)]  # connected through shared scans, as on the floor
+    cut, n = _overwhelming_cut(8, pairs, inliers, heavy)
+    assert cut == ((1, 5), (3, 7)) and n == 3
+    assert _overwhelming_cut(8, pairs, inliers, heavy[: STRONG_CUT_CONFLICTS - 1]) == ((), 0)
+    # the conflicts would only cut off one scan (a side of fewer than 3): named, not cut
+    assert _overwhelming_cut(8, pairs, inliers, [(0.6, 0, 1), (0.5, 0, 2), (0.4, 0, 3)]) == ((), 0)
+    # conflicts that do not split into two sides (a triangle) are not two places: named, not cut
+    assert _overwhelming_cut(8, pairs, inliers, [(0.6, 0, 4), (0.5, 4, 6), (0.4, 0, 6)]) == ((), 0)

@@ -26,7 +26,10 @@ A pose graph's solution can be wrong in two ways that the synchroniser cannot se
   saw as empty (:func:`~mdgd_pyg.frontend.visibility.free_space_violation`, where the free-space test is on). Such
   a *conflict* between scans ``a`` and ``b`` of one group means that a wrong pair lies on every path between them;
   the weakest set of pairs that separates them (a minimum cut, the pairs' inliers as capacities) is the wrong join
-  when each of its pairs is weak (fewer than ``strong_inliers``). Otherwise the conflict is only named.
+  when each of its pairs is weak (fewer than ``strong_inliers``). Otherwise the conflict is only named, unless the
+  evidence is overwhelming: conflicts of ``STRONG_CUT_FACTOR`` times the threshold or more between two sides of
+  scans (two look-alike rooms joined by strong pairs), at least ``STRONG_CUT_CONFLICTS`` of them across the
+  minimum cut between those sides, which then is cut whatever its pairs (docs/method.md §23.1).
 
 :func:`verify_solution` returns the pairs to drop (the contradicted joins' pairs and the weak cuts), the evidence,
 and one line per finding; the pipeline drops them, synchronises again and names the scans in its warnings.
@@ -56,6 +59,11 @@ EDGE_DEG = 5.0
 EDGE_VOXELS = 10.0
 #: a weak bridge is confirmed by another pair across that the solution puts this much together (free space on)
 CONFIRM_OVERLAP = 0.1
+#: a minimum cut with a strong pair is made only when this many conflicts of at least this many times the
+#: free-space threshold lie across it (right kitchen fragments reach 2.2 times, look-alike rooms 12; §23.1)
+STRONG_CUT_CONFLICTS, STRONG_CUT_FACTOR = 3, 4.0
+#: ... and each side of it keeps at least this many scans of the group
+STRONG_CUT_MIN_SIDE = 3
 
 
 @dataclass(frozen=True)
@@ -100,6 +108,7 @@ class Conflict:
     b: int
     violation: float
     cut: tuple[Pair, ...]
+    across: int = 0  # a cut with strong pairs: how many overwhelming conflicts it resolves (_overwhelming_cut)
 
 
 @dataclass(frozen=True)
@@ -153,7 +162,12 @@ class Verification:
         for c in self.conflicts:
             head = (f"{names[c.a]} and {names[c.b]}: placed together, {c.violation:.0%} of one's points lie in space "
                     "the other's sensor saw as empty")
-            if c.cut:
+            if c.cut and c.across:
+                cut = ", ".join(f"{names[i]}-{names[j]}" for i, j in c.cut)
+                out.append(f"{head}, and {c.across} more pairs of scans across the same join conflict too; "
+                           f"the pair(s) {cut} that joined them, strong ones included, are left out (the scans split "
+                           "into separate groups)")
+            elif c.cut:
                 cut = ", ".join(f"{names[i]}-{names[j]}" for i, j in c.cut)
                 out.append(f"{head}; the weak pair(s) {cut} that joined them are left out (the scans split into "
                            "separate groups)")
@@ -202,6 +216,41 @@ def _weak_cut(n: int, pairs: Sequence[Pair], inliers: dict[Pair, int], a: int, b
     _, (side_a, _) = nx.minimum_cut(G, a, b)
     cut = tuple(sorted(p for p in pairs if (p[0] in side_a) != (p[1] in side_a)))
     return cut if cut and all(inliers[p] < strong_inliers for p in cut) else ()
+
+
+def _overwhelming_cut(n: int, pairs: Sequence[Pair], inliers: dict[Pair, int],
+                      conflicts: Sequence[tuple[float, int, int]]) -> tuple[tuple[Pair, ...], int]:
+    """The minimum cut (capacities: inliers, strong pairs too) that separates the two sides of the largest set of
+    connected ``conflicts`` ``(violation, a, b)``, when they split into two sides (the conflict graph is bipartite:
+    two look-alike places, each scan of one conflicting with scans of the other), at least
+    ``STRONG_CUT_CONFLICTS`` of them lie across the cut and each side keeps ``STRONG_CUT_MIN_SIDE`` scans: ``(cut,
+    conflicts across it)``; else ``((), 0)``."""
+    import networkx as nx
+
+    C = nx.Graph()
+    C.add_edges_from((a, b) for _, a, b in conflicts)
+    if C.number_of_edges() < STRONG_CUT_CONFLICTS:
+        return (), 0
+    part = C.subgraph(max(nx.connected_components(C), key=len))
+    if part.number_of_edges() < STRONG_CUT_CONFLICTS or not nx.is_bipartite(part):
+        return (), 0
+    one, two = nx.bipartite.sets(part)
+    G = nx.DiGraph()
+    G.add_nodes_from(range(n))
+    for p in pairs:
+        G.add_edge(p[0], p[1], capacity=inliers[p])
+        G.add_edge(p[1], p[0], capacity=inliers[p])
+    G.add_edges_from(("s", k) for k in one)  # no capacity: infinite
+    G.add_edges_from((k, "t") for k in two)
+    _, (side, rest) = nx.minimum_cut(G, "s", "t")
+    side, rest = side - {"s"}, rest - {"t"}
+    held = components(n, list(pairs))
+    group = set(np.flatnonzero(held == held[next(iter(one))]).tolist())
+    if min(len(side & group), len(rest & group)) < STRONG_CUT_MIN_SIDE:
+        return (), 0
+    across = sum((a in side) != (b in side) for a, b in part.edges)
+    cut = tuple(sorted(p for p in pairs if (p[0] in side) != (p[1] in side)))
+    return (cut, across) if across >= STRONG_CUT_CONFLICTS else ((), 0)
 
 
 def verify_solution(poses: np.ndarray, transforms: dict[Pair, np.ndarray], inliers: dict[Pair, int],
@@ -432,5 +481,13 @@ def _free_space_conflicts(n, poses, transforms, inliers, voxel_size, points, vie
         cut = _weak_cut(n, pairs, inliers, a, b, strong_inliers)
         cuts.update(cut)
         out.append(Conflict(a, b, float(v), cut))
+    pairs = [p for p in kept if p not in cuts]
+    comp = components(n, pairs)
+    heavy = [(v, a, b) for v, a, b in found if v >= STRONG_CUT_FACTOR * free_space and comp[a] == comp[b]]
+    cut, across = _overwhelming_cut(n, pairs, inliers, heavy)
+    if cut:  # named by its worst conflict, which it resolves
+        v, a, b = max(heavy)
+        cuts.update(cut)
+        out = [c for c in out if (c.a, c.b) != (a, b)] + [Conflict(a, b, float(v), cut, across - 1)]
     comp = components(n, [p for p in kept if p not in cuts])
     return [c for c in out if c.cut or comp[c.a] == comp[c.b]]  # a conflict a later cut resolved is not named
