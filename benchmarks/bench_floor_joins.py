@@ -3,8 +3,8 @@
 
 Rooms share no surface, so every pair of scans from two rooms in one reported group is wrong. Printed per run:
 groups, placed scans, cross-room pairs in a group, same-room pairs in a group that are wrong (> 5° or > 0.5 m) and
-right, the pairs the free-space test still rejects, and the re-voted pairs (docs/method.md §23), same-room and
-cross-room, with the flag each ended with.
+right, the pairs the free-space test still rejects, the re-voted pairs (docs/method.md §23), same-room and
+cross-room, with the flag each ended with, and the pairs the ground-plane search put in the graph (§24).
 
 Run:  OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_floor_joins.py [--scans 100] [--fine off]
 """
@@ -50,7 +50,8 @@ def run(n: int, fine: str, candidates: int) -> dict:
                if p.revoted]
     return {"n": n, "rooms": int(room.max()) + 1, "s": seconds, "groups": int(res.component[res.placed].max()) + 1,
             "placed": int(res.placed.sum()), "cross": cross, "wrong": wrong, "right": right,
-            "rejected": sum(p.flag == "free-space conflict" for p in res.pairs), "revoted": revoted}
+            "rejected": sum(p.flag == "free-space conflict" for p in res.pairs), "revoted": revoted,
+            "searched": [bool(room[p.i] == room[p.j]) for p in res.pairs if p.ground_searched and p.flag == ""]}
 
 
 def main(argv=None) -> int:
@@ -60,15 +61,16 @@ def main(argv=None) -> int:
     ap.add_argument("--candidates", type=int, default=30)
     args = ap.parse_args(argv)
     print("| scans | rooms | groups | placed | cross-room pairs in a group | wrong same-room | right same-room | "
-          "still rejected | re-voted: same-room / cross-room (flags) | s |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "still rejected | re-voted: same-room / cross-room (flags) | ground-searched used: same / cross | s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for n in args.scans:
         r = run(n, args.fine, args.candidates)
         same = [v for v in r["revoted"] if v[2]]
         other = [v for v in r["revoted"] if not v[2]]
         flags = ", ".join(f"{i}-{j}: {'same' if s else 'cross'}, {k} inl, {f}" for i, j, s, k, f in r["revoted"])
         print(f"| {r['n']} | {r['rooms']} | {r['groups']} | {r['placed']} | {r['cross']} | {r['wrong']} | "
-              f"{r['right']} | {r['rejected']} | {len(same)} / {len(other)} ({flags or '-'}) | {r['s']:.0f} |")
+              f"{r['right']} | {r['rejected']} | {len(same)} / {len(other)} ({flags or '-'}) | "
+              f"{sum(r['searched'])} / {len(r['searched']) - sum(r['searched'])} | {r['s']:.0f} |")
     return 0
 
 

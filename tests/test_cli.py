@@ -191,3 +191,22 @@ def test_summary_names_the_re_voted_pairs(tmp_path, capsys):
     line = next(ln for ln in capsys.readouterr().out.splitlines() if "re-voted" in ln)
     assert "1 pair(s)" in line and f"{result.names[p.i]}-{result.names[p.j]}" in line
     assert result.pairs[k].as_dict()["revoted"] is True
+
+
+def test_summary_names_the_ground_searched_pairs(tmp_path, capsys):
+    from dataclasses import replace
+
+    from mdgd_pyg.commands.register import print_summary
+    from mdgd_pyg.pipeline import register_scans
+
+    scans, _ = box_scans(0)
+    result = register_scans(scans, progress=False, fine="off")
+    print_summary(result, [], tmp_path)
+    assert "ground-plane search" not in capsys.readouterr().out
+    k = next(n for n, p in enumerate(result.pairs) if p.T_ij is not None and p.flag == "")
+    result.pairs[k] = replace(result.pairs[k], ground_searched=True)  # as ground_search_bridges marks one (§24)
+    print_summary(result, [], tmp_path)
+    p = result.pairs[k]
+    line = next(ln for ln in capsys.readouterr().out.splitlines() if "ground-plane search" in ln)
+    assert "1 pair(s)" in line and f"{result.names[p.i]}-{result.names[p.j]}" in line
+    assert result.pairs[k].as_dict()["ground_searched"] is True

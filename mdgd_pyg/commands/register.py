@@ -218,6 +218,11 @@ def print_summary(result, files, out: Path) -> None:
         shown = ", ".join(revoted[:6]) + (f" and {len(revoted) - 6} more" if len(revoted) > 6 else "")
         print(f"translation re-voted: {len(revoted)} pair(s) the free-space test rejected got a pose that passes "
               f"it ({shown})")
+    searched = [f"{result.names[p.i]}-{result.names[p.j]}" for p in result.pairs if p.ground_searched and p.flag == ""]
+    if searched:  # docs/method.md §24
+        shown = ", ".join(searched[:6]) + (f" and {len(searched) - 6} more" if len(searched) > 6 else "")
+        print(f"ground-plane search: {len(searched)} pair(s) without usable matches joined by a pose unique on the "
+              f"ground, overlapping off it and passing the free-space test ({shown})")
     if result.unplaced():
         print(f"not placed: {', '.join(result.unplaced())}")
     print(f"outputs in {out}/: {', '.join(sorted(files))}")

@@ -116,7 +116,7 @@ def _median_spacing(inputs) -> float | None:
 
 def _records(pairs, stats, score, chosen, registered, transforms) -> list[PairRecord]:
     """One :class:`PairRecord` per candidate pair, from the stages' outputs."""
-    from mdgd_pyg.pipeline.stages import REVOTED
+    from mdgd_pyg.pipeline.stages import GROUND_SEARCHED, REVOTED
 
     chosen, bridges = set(chosen), set(registered.bridges)
     out = []
@@ -130,7 +130,7 @@ def _records(pairs, stats, score, chosen, registered, transforms) -> list[PairRe
             ok = flag in ("", "pruned")
             rec = replace(rec, T_ij=transforms.get(p, r.T), icr=r.icr, ipr=r.ipr, n_inliers=r.n_inliers, ok=ok,
                           residual=r.residual if ok else None, flag=flag, free_space=r.free_space,
-                          revoted=r.reason == REVOTED)
+                          revoted=r.reason == REVOTED, ground_searched=r.reason == GROUND_SEARCHED)
         out.append(rec)
     return out
 

@@ -24,7 +24,9 @@ class PairRecord:
     (``graph="pruned"`` only). ``free_space``: the fraction of one scan's points that ``T_ij`` puts in the other's
     observed free space (:func:`~mdgd_pyg.frontend.visibility.free_space_violation`; ``None`` unless
     ``free_space > 0`` and the scans have viewpoints). ``revoted``: RANSAC's pose failed the free-space test and
-    the pose is the translation re-vote's (:func:`~mdgd_pyg.pipeline.stages.revote_conflicts`).
+    the pose is the translation re-vote's (:func:`~mdgd_pyg.pipeline.stages.revote_conflicts`). ``ground_searched``:
+    the pose is the ground-plane search's, found without matches
+    (:func:`~mdgd_pyg.pipeline.stages.ground_search_bridges`).
     """
 
     i: int
@@ -43,6 +45,7 @@ class PairRecord:
     flag: str = "not chosen"
     free_space: float | None = None
     revoted: bool = False
+    ground_searched: bool = False
 
     def as_dict(self, names: Sequence[str] | None = None) -> dict[str, Any]:
         d = {
@@ -50,6 +53,7 @@ class PairRecord:
             "overlap": self.overlap, "chosen": self.chosen, "icr": self.icr, "ipr": self.ipr,
             "n_inliers": self.n_inliers, "ok": self.ok, "residual": self.residual, "bridge": self.bridge,
             "flag": self.flag, "free_space": self.free_space, "revoted": self.revoted,
+            "ground_searched": self.ground_searched,
             "T_ij": None if self.T_ij is None else np.asarray(self.T_ij).tolist(),
         }  # fmt: skip
         if names is not None:

@@ -25,7 +25,8 @@ from mdgd_pyg.geometry import geodesic_angle, se3_inverse
 from mdgd_pyg.graph.construction import components, k_eff
 
 __all__ = ["NEEDS_OVERLAP_ESTIMATE", "candidate_pairs", "overlap_scores", "choose_pairs", "pair_flag",
-           "RegisteredPairs", "register_pairs", "REVOTED", "revote_conflicts", "verify_links", "components",
+           "RegisteredPairs", "register_pairs", "REVOTED", "revote_conflicts", "GROUND_SEARCHED",
+           "ground_search_bridges", "verify_links", "components",
            "pose_graph", "synchronise", "verify", "refine_pairs", "fine_joint", "fine_quality"]
 
 # Synchronisers whose edge_conf overlap column must be an overlap estimate (the OverlapNet's), not a ranking.
@@ -98,7 +99,7 @@ def pair_flag(reg: PairRegistration, config: PipelineConfig, voxel_size: float) 
     (``config.free_space``) or ``"pruned"``."""
     if not reg.ok:
         return "registration failed"
-    if reg.n_inliers < config.min_inliers:
+    if reg.n_inliers < config.min_inliers and reg.reason != GROUND_SEARCHED:  # its evidence is not matches (§24)
         return "too few inliers"
     if _threshold(config) > 0 and reg.free_space is not None and reg.free_space > config.free_space:
         return "free-space conflict"
@@ -188,6 +189,8 @@ def register_pairs(features: Sequence[ScanFeatures], matches: dict[Pair, Matches
     out = RegisteredPairs(regs, flags, free_space=calibration)
     if config.graph == "sparse" and config.bridge:
         out = _bridge(out, features, matches, chosen, score, voxel_size, config, cache, keys)
+    if config.ground_search:
+        out = ground_search_bridges(out, features, matches, chosen, score, voxel_size, config, executor)
     return verify_links(len(features), out, chosen, config, voxel_size)
 
 
@@ -239,6 +242,90 @@ def _revote_job(feat_a, feat_b, m, T, voxel_size):
         return revote_translation(feat_a, feat_b, m, T, voxel_size)
 
 
+#: the reason of a registration that :func:`ground_search_bridges` found
+GROUND_SEARCHED = "ground-plane search"
+#: :func:`ground_search_bridges` keeps a pose at least this unique (its bird's-eye correlation over the best rival
+#: yaw's) whose scan b has at least this share of its off-ground points on scan a's
+GROUND_MIN_UNIQUENESS, GROUND_MIN_OVERLAP = 1.3, 0.25
+
+
+def ground_search_bridges(done: RegisteredPairs, features: Sequence[ScanFeatures], matches: dict[Pair, Matches],
+                          chosen: Sequence[Pair], score: np.ndarray, voxel_size: float, config: PipelineConfig,
+                          executor: Any = None) -> RegisteredPairs:
+    """Join the groups that registration and bridging left apart by the ground-plane search (docs/method.md §24).
+
+    Runs only while the free-space test is in force (each scan's origin is its viewpoint, so a wrong pose shows).
+    Each round, every group but the first searches its ``k_eff`` best-scoring matched pairs into other groups that
+    are not in the graph, between scans that both stand on a ground plane
+    (:func:`~mdgd_pyg.frontend.ground_search.fit_ground`); every pose with uniqueness at least
+    ``GROUND_MIN_UNIQUENESS``, off-ground overlap at least ``GROUND_MIN_OVERLAP`` and a measured violation within
+    the threshold enters the graph (reason :data:`GROUND_SEARCHED`, as a bridge), so :func:`verify_links` can ask
+    two of them to agree where they join two larger groups. Rounds repeat while one joins two groups."""
+    threshold = _threshold(config)
+    n = len(features)
+    if threshold <= 0 or n < 2 or any(f.points is None or f.viewpoint is None for f in features):
+        return done
+    regs, flags, added = dict(done.registrations), dict(done.flags), list(done.bridges)
+    planes: dict[int, Any] = {}
+    tried: set[Pair] = set()
+    k = k_eff(config.k, n)
+    while True:
+        used = [p for p in (set(chosen) | set(added)) if flags.get(p) == ""]
+        comp = components(n, sorted(used))
+        if comp.max() == 0:
+            break
+        todo = []
+        for c in range(1, comp.max() + 1):
+            cand = sorted((p for p in matches if p not in tried and flags.get(p, "x") != ""
+                           and (comp[p[0]] == c) != (comp[p[1]] == c)), key=lambda p: -score[p])
+            todo += [p for p in cand if p not in todo][:k]
+        todo = [p for p in todo if _ground(planes, features, p[0], voxel_size, config.seed) is not None
+                and _ground(planes, features, p[1], voxel_size, config.seed) is not None]
+        if not todo:
+            break
+        tried.update(todo)
+        items = [(features[i], features[j], planes[i], planes[j], matches[(i, j)], voxel_size, config.seed)
+                 for i, j in todo]
+        pool = config.job_threads() if executor is None else 1
+        found = map_jobs(_ground_job, items, executor, False, "ground search", pool)
+        joined = False
+        for p, c in zip(todo, found, strict=True):
+            if (c is None or c.uniqueness < GROUND_MIN_UNIQUENESS or c.overlap < GROUND_MIN_OVERLAP
+                    or c.free_space is None or not 0 < c.free_space <= threshold):
+                continue
+            residual = None
+            if config.graph == "pruned":
+                from mdgd_pyg.frontend.pairwise import median_nn_distance
+
+                residual = median_nn_distance(features[p[1]].points, features[p[0]].points, c.T,
+                                              max_dist=config.prune_range_voxels * voxel_size)
+            regs[p] = PairRegistration(c.T, c.icr, c.ipr, c.n_inliers, True, GROUND_SEARCHED, residual, c.free_space)
+            flags[p] = pair_flag(regs[p], config, voxel_size)
+            if flags[p] == "":
+                added.append(p)
+                joined = joined or comp[p[0]] != comp[p[1]]
+        if not joined:
+            break
+    return RegisteredPairs(regs, flags, tuple(added), done.free_space)
+
+
+def _ground(planes: dict, features: Sequence[ScanFeatures], i: int, voxel_size: float, seed: int):
+    """Scan ``i``'s ground plane, fitted once (``None``: it has none)."""
+    if i not in planes:
+        from mdgd_pyg.frontend.ground_search import fit_ground
+
+        planes[i] = fit_ground(features[i].points, features[i].viewpoint, voxel_size, seed)
+    return planes[i]
+
+
+def _ground_job(feat_a, feat_b, plane_a, plane_b, m, voxel_size, seed):
+    from mdgd_pyg.frontend.ground_search import ground_search
+    from mdgd_pyg.frontend.jobs import limit_threads
+
+    with limit_threads(1):
+        return ground_search(feat_a, feat_b, plane_a, plane_b, m, voxel_size, seed)
+
+
 #: :func:`verify_links`: a pair is strong from this many times ``config.min_inliers`` RANSAC inliers; links between
 #: groups of at least this many scans are checked; two weak links agree within this rotation (degrees) and this many
 #: voxels at the linked group's centre
@@ -286,7 +373,9 @@ def verify_links(n: int, registered: RegisteredPairs, chosen: Sequence[Pair], co
         dist = np.linalg.norm(at[:, None, :3] - at[None, :, :3], axis=2)
         agree = (angle <= LINK_AGREE_DEG) & (dist <= LINK_AGREE_VOXELS * voxel_size)
         # a re-voted pose was chosen by the free-space test, so that test cannot also confirm it (§23)
-        seen = np.array([_free_space_verified(regs[p], config) and regs[p].reason != REVOTED for p in pairs])
+        # nor can it confirm a ground-searched one (§24)
+        seen = np.array([_free_space_verified(regs[p], config) and regs[p].reason not in (REVOTED, GROUND_SEARCHED)
+                         for p in pairs])
         support = agree.sum(1) + agree @ seen  # a link the free-space test passed counts as a second view
         weight = agree @ np.array([regs[p].n_inliers for p in pairs])
         best = int(np.lexsort((-weight, -support))[0])  # most support; a tie goes to the agreeing inliers
