@@ -246,14 +246,17 @@ class Run(NamedTuple):
     times: dict
     warnings: list
     label: str
+    marked: tuple = ()  # (i, j, how, flag, T_ij): pairs re-voted (§23) or ground-searched (§24), in the graph or not
 
 
 def run_mdgd(s: ScanSet, method: str, seed: int, cache_dir: Path) -> Run:
     from mdgd_pyg.pipeline import register_scans
 
     res = register_scans(s.paths, cache=cache_dir, progress=False, seed=seed, **MDGD_METHODS[method])
+    marked = tuple((p.i, p.j, "re-voted" if p.revoted else "ground-searched", p.flag or "used", np.asarray(p.T_ij))
+                   for p in res.pairs if p.revoted or p.ground_searched)
     return Run(np.asarray(res.poses), np.asarray(res.placed, bool), np.asarray(res.component), dict(res.times),
-               list(res.warnings), f"v={res.voxel_size:.3g}")  # fmt: skip
+               list(res.warnings), f"v={res.voxel_size:.3g}", marked)  # fmt: skip
 
 
 def open3d_multiway(paths: list[Path], voxel: float, seed: int = 0) -> tuple[np.ndarray, dict[str, float]]:
@@ -395,7 +398,7 @@ def score(run: Run, s: ScanSet) -> dict:
     out = {"scans": len(s.paths), "groups": count_groups(run.placed, run.component), "placed": int(run.placed.sum()),
            "within": within_fraction(run, s), "wrong": wrong_but_placed(run, s),
            "connected": bool(gt_connected(s.overlap)), "seconds": float(run.times["total"]),
-           "warnings": len(run.warnings)}  # fmt: skip
+           "warnings": len(run.warnings), "marked": marked_pairs(run, s)}  # fmt: skip
     for bench, (log, info) in s.logs.items():
         out[f"RR_{bench}"] = recall(run, log, info)
     return out
@@ -448,6 +451,38 @@ def table(records: list[dict]) -> list[str]:
                      f"{_rr(r.get('RR_3DLoMatch'))} | {len(r['wrong'])} | {'yes' if r['connected'] else 'no'} | "
                      f"{r['seconds']:.1f} | {r['warnings']} |")  # fmt: skip
     return lines
+
+
+def marked_pairs(run: Run, s: ScanSet) -> list[dict]:
+    """Each re-voted or ground-searched pair's own pose against the GT (not the solution's)."""
+    from mdgd_pyg.geometry import geodesic_angle
+
+    out = []
+    for i, j, how, flag, T in run.marked:
+        E = np.linalg.inv(np.linalg.inv(s.gt[i]) @ s.gt[j]) @ T
+        out.append({"i": s.names[i], "j": s.names[j], "how": how, "flag": flag,
+                    "re_deg": float(np.degrees(geodesic_angle(E[:3, :3], np.eye(3)))),
+                    "te": float(np.linalg.norm(E[:3, 3]))})  # fmt: skip
+    return out
+
+
+def marked_table(records: list[dict]) -> list[str]:
+    """Per run with any: the re-voted and ground-searched pairs, used or not, and the worst error of the used."""
+    lines = ["| set | method | re-voted: used / all | ground-searched: used / all | worst used (deg, m) | left out |",
+             "|---|---|---|---|---|---|"]
+    for r in records:
+        m = r.get("marked") or []
+        if not m:
+            continue
+        used = [x for x in m if x["flag"] == "used"]
+        count = {h: (sum(x["how"] == h for x in used), sum(x["how"] == h for x in m)) for h in ("re-voted",
+                                                                                                 "ground-searched")}
+        worst = (f"{max(x['re_deg'] for x in used):.2f}, {max(x['te'] for x in used):.3g}" if used else "-")
+        out = ", ".join(f"{x['i']}-{x['j']} {x['flag']} ({x['re_deg']:.1f} deg, {x['te']:.2g} m)" for x in m
+                        if x["flag"] != "used") or "-"
+        lines.append(f"| {r['set']} | {r['method']} | {count['re-voted'][0]} / {count['re-voted'][1]} | "
+                     f"{count['ground-searched'][0]} / {count['ground-searched'][1]} | {worst} | {out} |")
+    return lines if len(lines) > 2 else ["none"]
 
 
 def wrong_lists(records: list[dict]) -> list[str]:
@@ -550,6 +585,8 @@ def main(argv: list[str] | None = None) -> int:
             + "; ".join(f"{k} within {v.within_deg:g} deg / {v.within_te:g} m, wrong > {v.wrong_deg:g} deg or "
                         f"> {v.wrong_te:g} m" for k, v in KINDS.items()), "",
             "## Wrong-but-placed pairs", ""] + wrong_lists(records)  # fmt: skip
+    out += ["", "## Re-voted and ground-searched pairs (docs/method.md §23, §24), each pair's own pose", ""]
+    out += marked_table(records)
     if args.floor and full_sets:
         out += ["", "## GT-ICP floor (full sets)", ""] + floor_table(full_sets)
     print("\n".join(out[n_head:]))

@@ -64,10 +64,10 @@ class PipelineConfig:
             not measured.
         bridge: sparse graph only: when the registered pairs leave the scans in several groups, also try the
             best-scoring pairs between groups (at most ``k_eff`` per group and round).
-        ground_search: when the scans are still in several groups after bridging and the free-space test is on,
-            search the best-scoring failed pairs between groups whose scans both stand on a ground plane over yaw
-            and ground translation, without descriptors (:mod:`mdgd_pyg.frontend.ground_search`, docs/method.md
-            §24); a pose joins only when it is unique, overlaps off the ground and passes the free-space test.
+        ground_search: where the free-space test is on, search pairs across the graph's cuts (groups still apart
+            after bridging, joins that rest on one weak pair) whose scans both stand on a ground plane, over yaw and
+            ground translation without descriptors (:mod:`mdgd_pyg.frontend.ground_search`, docs/method.md §24); a
+            pose enters only when it is unique, overlaps off the ground and passes the free-space test.
         fine: the last stage, from the synchronised poses: ``"joint"`` (default; every overlapping pair, not only
             the graph's, at finer and finer resolution, all poses optimised together on a robust point-to-plane
             objective, :mod:`mdgd_pyg.fine`), ``"pairwise"`` (``refine`` rounds of ICP of the used pairs, then

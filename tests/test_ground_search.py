@@ -153,3 +153,25 @@ def test_the_stage_joins_a_split_pair_only_with_the_free_space_test_on(yard):
     assert off is done
     # a stage switched off leaves the pair out
     assert not PipelineConfig(ground_search=False).ground_search
+
+
+def test_cuts_are_the_groups_and_the_weak_pairs_that_alone_hold_a_group_together():
+    from mdgd_pyg.pipeline.stages import LINK_STRONG, _ground_cuts
+
+    config = PipelineConfig()
+    strong, weak = LINK_STRONG * config.min_inliers, config.min_inliers
+
+    def reg(n):
+        return PairRegistration(np.eye(4), 0.5, 0.1, n, True)
+
+    # scans 0-1-2 | 3-4 joined by the weak pair 2-3; scan 5 alone; 0-1, 1-2 strong, 3-4 strong
+    used = [(0, 1), (1, 2), (2, 3), (3, 4)]
+    regs = {(0, 1): reg(strong), (1, 2): reg(strong), (2, 3): reg(weak), (3, 4): reg(strong)}
+    cuts = {frozenset((tuple(np.flatnonzero(a)), tuple(np.flatnonzero(b)))) for a, b in _ground_cuts(6, used, regs,
+                                                                                                      config)}
+    assert cuts == {frozenset(((5,), (0, 1, 2, 3, 4))), frozenset(((3, 4), (0, 1, 2)))}
+    # the same join by a strong pair is no cut; a second pair across it makes 2-3 no bridge
+    regs[(2, 3)] = reg(strong)
+    assert len(_ground_cuts(6, used, regs, config)) == 1
+    regs[(2, 3)], regs[(1, 4)] = reg(weak), reg(weak)
+    assert len(_ground_cuts(6, used + [(1, 4)], regs, config)) == 1

@@ -247,20 +247,26 @@ GROUND_SEARCHED = "ground-plane search"
 #: :func:`ground_search_bridges` keeps a pose at least this unique (its bird's-eye correlation over the best rival
 #: yaw's) whose scan b has at least this share of its off-ground points on scan a's
 GROUND_MIN_UNIQUENESS, GROUND_MIN_OVERLAP = 1.3, 0.25
+#: rounds of :func:`ground_search_bridges` that may pass with no pose entering before it stops (each searches up to
+#: ``k_eff`` new pairs per cut)
+GROUND_PATIENCE = 2
 
 
 def ground_search_bridges(done: RegisteredPairs, features: Sequence[ScanFeatures], matches: dict[Pair, Matches],
                           chosen: Sequence[Pair], score: np.ndarray, voxel_size: float, config: PipelineConfig,
                           executor: Any = None) -> RegisteredPairs:
-    """Join the groups that registration and bridging left apart by the ground-plane search (docs/method.md §24).
+    """Join groups, and back up joins that rest on one weak pair, by the ground-plane search (docs/method.md §24).
 
     Runs only while the free-space test is in force (each scan's origin is its viewpoint, so a wrong pose shows).
-    Each round, every group but the first searches its ``k_eff`` best-scoring matched pairs into other groups that
-    are not in the graph, between scans that both stand on a ground plane
-    (:func:`~mdgd_pyg.frontend.ground_search.fit_ground`); every pose with uniqueness at least
+    The cuts searched: every group of the graph but the first against the rest, and every weak pair (fewer than
+    ``LINK_STRONG * min_inliers`` inliers) that alone holds two parts of a group together (a bridge of the graph),
+    one part against the other. Across each cut, its ``k_eff`` best-scoring matched pairs that are not in the
+    graph are searched, between scans that both stand on a ground plane
+    (:func:`~mdgd_pyg.frontend.ground_search.fit_ground`). Every pose with uniqueness at least
     ``GROUND_MIN_UNIQUENESS``, off-ground overlap at least ``GROUND_MIN_OVERLAP`` and a measured violation within
-    the threshold enters the graph (reason :data:`GROUND_SEARCHED`, as a bridge), so :func:`verify_links` can ask
-    two of them to agree where they join two larger groups. Rounds repeat while one joins two groups."""
+    the threshold enters the graph (reason :data:`GROUND_SEARCHED`, as a bridge): a weak pair, which
+    :func:`verify_links` and the solution check (§21) weigh like any other. Rounds repeat until
+    ``GROUND_PATIENCE`` rounds in a row let no pose enter; each pair is searched once."""
     threshold = _threshold(config)
     n = len(features)
     if threshold <= 0 or n < 2 or any(f.points is None or f.viewpoint is None for f in features):
@@ -269,15 +275,14 @@ def ground_search_bridges(done: RegisteredPairs, features: Sequence[ScanFeatures
     planes: dict[int, Any] = {}
     tried: set[Pair] = set()
     k = k_eff(config.k, n)
+    misses = 0
     while True:
-        used = [p for p in (set(chosen) | set(added)) if flags.get(p) == ""]
-        comp = components(n, sorted(used))
-        if comp.max() == 0:
-            break
+        used = sorted(p for p in (set(chosen) | set(added)) if flags.get(p) == "")
         todo = []
-        for c in range(1, comp.max() + 1):
+        for a, b in _ground_cuts(n, used, regs, config):
             cand = sorted((p for p in matches if p not in tried and flags.get(p, "x") != ""
-                           and (comp[p[0]] == c) != (comp[p[1]] == c)), key=lambda p: -score[p])
+                           and ((a[p[0]] and b[p[1]]) or (b[p[0]] and a[p[1]]))),
+                          key=lambda p: (p[1] - p[0] != 1, -score[p]))
             todo += [p for p in cand if p not in todo][:k]
         todo = [p for p in todo if _ground(planes, features, p[0], voxel_size, config.seed) is not None
                 and _ground(planes, features, p[1], voxel_size, config.seed) is not None]
@@ -288,7 +293,7 @@ def ground_search_bridges(done: RegisteredPairs, features: Sequence[ScanFeatures
                  for i, j in todo]
         pool = config.job_threads() if executor is None else 1
         found = map_jobs(_ground_job, items, executor, False, "ground search", pool)
-        joined = False
+        entered = False
         for p, c in zip(todo, found, strict=True):
             if (c is None or c.uniqueness < GROUND_MIN_UNIQUENESS or c.overlap < GROUND_MIN_OVERLAP
                     or c.free_space is None or not 0 < c.free_space <= threshold):
@@ -303,10 +308,32 @@ def ground_search_bridges(done: RegisteredPairs, features: Sequence[ScanFeatures
             flags[p] = pair_flag(regs[p], config, voxel_size)
             if flags[p] == "":
                 added.append(p)
-                joined = joined or comp[p[0]] != comp[p[1]]
-        if not joined:
+                entered = True
+        misses = 0 if entered else misses + 1
+        if misses > GROUND_PATIENCE:
             break
     return RegisteredPairs(regs, flags, tuple(added), done.free_space)
+
+
+def _ground_cuts(n: int, used: Sequence[Pair], regs: dict, config: PipelineConfig) -> list[tuple[np.ndarray, ...]]:
+    """``(a, b)`` masks ``(n,)`` of the two sides of each cut :func:`ground_search_bridges` searches: each group
+    but the first against the other scans; each weak pair that is a bridge of the graph, its two parts."""
+    import networkx as nx
+
+    comp = components(n, used)
+    cuts = [(comp == c, comp != c) for c in range(1, comp.max() + 1)]
+    G = nx.Graph()
+    G.add_nodes_from(range(n))
+    G.add_edges_from(used)
+    for u, v in nx.bridges(G):
+        if regs[(min(u, v), max(u, v))].n_inliers >= LINK_STRONG * config.min_inliers:
+            continue
+        G.remove_edge(u, v)
+        side = np.zeros(n, dtype=bool)
+        side[list(nx.node_connected_component(G, v))] = True
+        G.add_edge(u, v)
+        cuts.append((side, (comp == comp[u]) & ~side))
+    return cuts
 
 
 def _ground(planes: dict, features: Sequence[ScanFeatures], i: int, voxel_size: float, seed: int):
