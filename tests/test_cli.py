@@ -210,3 +210,25 @@ def test_summary_names_the_ground_searched_pairs(tmp_path, capsys):
     line = next(ln for ln in capsys.readouterr().out.splitlines() if "ground-plane search" in ln)
     assert "1 pair(s)" in line and f"{result.names[p.i]}-{result.names[p.j]}" in line
     assert result.pairs[k].as_dict()["ground_searched"] is True
+
+
+@pytest.mark.parametrize("value, expected", [(None, True), ("off", False), ("on", True)])
+def test_ground_search_flag_reaches_the_pipeline(tmp_path, monkeypatch, value, expected):
+    import mdgd_pyg.pipeline
+
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def spy(*args, **kwargs):
+        seen.update(kwargs)
+        raise Stop
+
+    monkeypatch.setattr(mdgd_pyg.pipeline, "register_scans", spy)
+    scan = tmp_path / "s0.npy"
+    np.save(scan, np.random.default_rng(0).normal(size=(50, 3)))
+    argv = ["register", str(scan), str(scan), "--out", str(tmp_path / "out"), "--quiet"]
+    with pytest.raises(Stop):
+        run_cli(argv + ([] if value is None else ["--ground-search", value]))
+    assert seen["ground_search"] is expected

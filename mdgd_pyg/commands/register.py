@@ -105,6 +105,10 @@ def add_common_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sc2", choices=("off", "weak", "all"), default="weak",
                    help="second-order spatial compatibility (SC²-PCR) in the pairwise registration: weak (default) "
                         "re-checks the pairs RANSAC leaves under 30 inliers, all lets its pose compete in every pair")
+    p.add_argument("--ground-search", choices=("on", "off"), default="on",
+                   help="where the free-space test is on, search pairs between groups still apart (or joined by one "
+                        "weak pair) whose scans stand on a ground plane over yaw and ground translation, without "
+                        "descriptors (laser scans far apart with no right FPFH match); on (default) or off")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--no-figure", action="store_true", help="do not draw overview.png")
     p.add_argument("--no-html", action="store_true", help="do not write report.html (the interactive page)")
@@ -176,7 +180,7 @@ def run_pipeline(inputs, args, command: str, **kwargs):
                 inputs, voxel_size=args.voxel_size, max_keypoints=args.max_keypoints, k=args.k, graph=args.graph,
                 sync=args.sync, overlap=args.overlap, seed=args.seed, progress=not args.quiet, fine=args.fine,
                 candidates=getattr(args, "candidates", "auto"), free_space=getattr(args, "free_space", "auto"),
-                sc2=getattr(args, "sc2", "weak"),
+                sc2=getattr(args, "sc2", "weak"), ground_search=getattr(args, "ground_search", "on") == "on",
                 viewpoints="origin" if args.orient_normals else None, executor=executor,
                 cache=getattr(args, "cache_dir", None), **kwargs,
             )  # fmt: skip
