@@ -247,9 +247,6 @@ GROUND_SEARCHED = "ground-plane search"
 #: :func:`ground_search_bridges` keeps a pose at least this unique (its bird's-eye correlation over the best rival
 #: yaw's) whose scan b has at least this share of its off-ground points on scan a's
 GROUND_MIN_UNIQUENESS, GROUND_MIN_OVERLAP = 1.3, 0.25
-#: rounds of :func:`ground_search_bridges` that may pass with no pose entering before it stops (each searches up to
-#: ``k_eff`` new pairs per cut)
-GROUND_PATIENCE = 2
 
 
 def ground_search_bridges(done: RegisteredPairs, features: Sequence[ScanFeatures], matches: dict[Pair, Matches],
@@ -265,8 +262,8 @@ def ground_search_bridges(done: RegisteredPairs, features: Sequence[ScanFeatures
     (:func:`~mdgd_pyg.frontend.ground_search.fit_ground`). Every pose with uniqueness at least
     ``GROUND_MIN_UNIQUENESS``, off-ground overlap at least ``GROUND_MIN_OVERLAP`` and a measured violation within
     the threshold enters the graph (reason :data:`GROUND_SEARCHED`, as a bridge): a weak pair, which
-    :func:`verify_links` and the solution check (§21) weigh like any other. Rounds repeat until
-    ``GROUND_PATIENCE`` rounds in a row let no pose enter; each pair is searched once."""
+    :func:`verify_links` and the solution check (§21) weigh like any other. Rounds repeat while one enters; each pair
+    is searched once."""
     threshold = _threshold(config)
     n = len(features)
     if threshold <= 0 or n < 2 or any(f.points is None or f.viewpoint is None for f in features):
@@ -275,7 +272,6 @@ def ground_search_bridges(done: RegisteredPairs, features: Sequence[ScanFeatures
     planes: dict[int, Any] = {}
     tried: set[Pair] = set()
     k = k_eff(config.k, n)
-    misses = 0
     while True:
         used = sorted(p for p in (set(chosen) | set(added)) if flags.get(p) == "")
         todo = []
@@ -309,8 +305,7 @@ def ground_search_bridges(done: RegisteredPairs, features: Sequence[ScanFeatures
             if flags[p] == "":
                 added.append(p)
                 entered = True
-        misses = 0 if entered else misses + 1
-        if misses > GROUND_PATIENCE:
+        if not entered:
             break
     return RegisteredPairs(regs, flags, tuple(added), done.free_space)
 
