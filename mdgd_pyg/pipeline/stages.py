@@ -257,9 +257,10 @@ def ground_search_bridges(done: RegisteredPairs, features: Sequence[ScanFeatures
     Runs only while the free-space test is in force (each scan's origin is its viewpoint, so a wrong pose shows).
     The cuts searched: every group of the graph but the first against the rest, and every weak pair (fewer than
     ``LINK_STRONG * min_inliers`` inliers) that alone holds two parts of a group together (a bridge of the graph),
-    one part against the other. Across each cut, its ``k_eff`` best-scoring matched pairs that are not in the
-    graph are searched, between scans that both stand on a ground plane
-    (:func:`~mdgd_pyg.frontend.ground_search.fit_ground`). Every pose with uniqueness at least
+    one part against the other. Across each cut, ``k_eff`` matched pairs that are not in the graph are searched per
+    round, between scans that both stand on a ground plane (:func:`~mdgd_pyg.frontend.ground_search.fit_ground`):
+    neighbours in the input order first (a recording's order is a cue, never a requirement), then by score. Every
+    pose with uniqueness at least
     ``GROUND_MIN_UNIQUENESS``, off-ground overlap at least ``GROUND_MIN_OVERLAP`` and a measured violation within
     the threshold enters the graph (reason :data:`GROUND_SEARCHED`, as a bridge): a weak pair, which
     :func:`verify_links` and the solution check (§21) weigh like any other. Rounds repeat while one enters; each pair
